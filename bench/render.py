@@ -36,7 +36,8 @@ def naive(backend: str, models: int, real: str | None) -> dict:
 
     from s3d_data import cameras, shards
     from s3d_data.dataset import Slot  # noqa: F401  (same package import cost as ours)
-    from s3d_data.meshes import load, normalize
+    from s3d_data.frame import normalize
+    from s3d_data.meshes import load
     from s3d_data.pipeline import view_cameras
     from s3d_data.sources import list_models
 

@@ -8,7 +8,7 @@ same run on the same meshes, with accuracy against an exact reference.
 Meshes: per procedural category, models 0 .. --models-1 of its render spec
 (``render_specs/<category>.toml``), and with ``--real`` the first
 --real-models of a folder, loaded (and repaired) by ``meshes.load`` and
-normalised by ``meshes.normalize`` as the render pipeline does: centred,
+normalised by ``s3d_data.frame.normalize`` as the render pipeline does: centred,
 longest side 1, inside the object cube [-0.5, 0.5]^3.
 
 - ours: ``s3d_data.voxelize.voxelize`` with the spec's ``[voxels]``
@@ -54,8 +54,10 @@ import numpy as np  # noqa: E402
 import scipy  # noqa: E402
 import trimesh  # noqa: E402
 
-from s3d_data.meshes import MeshError, load, normalize  # noqa: E402
-from s3d_data.pipeline import cpu_model, resolve_spec  # noqa: E402
+from s3d_data.files import cpu_model  # noqa: E402
+from s3d_data.frame import normalize  # noqa: E402
+from s3d_data.meshes import MeshError, load  # noqa: E402
+from s3d_data.pipeline import resolve_spec  # noqa: E402
 from s3d_data.sources import list_models  # noqa: E402
 from s3d_data.specs import load_spec  # noqa: E402
 from s3d_data.voxelize import voxelize  # noqa: E402

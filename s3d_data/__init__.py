@@ -1,1 +1,54 @@
-"""s3d data toolkit."""
+"""s3d data toolkit: mesh sets in, rendered training data out (CONVENTIONS.md).
+
+The public API, re-exported here (each name loads its module on first use,
+so ``import s3d_data`` stays light and ``s3d_data.cameras`` needs no GL or
+mesh library):
+
+- specs: :class:`RenderSpec`, :func:`load_spec`, :func:`spec_from_dict`,
+  :func:`resolve_spec` (command-line overrides), :class:`SpecError`;
+- datasets: :func:`render_dataset`, :func:`merge_parts`, :func:`build_images`
+  (photographs, Pix3D), :func:`meanshape_dataset`, :func:`meanshape_surface`;
+- reading: :func:`iter_views`, :func:`iter_samples`, :func:`read_manifest`,
+  :class:`DatasetError`;
+- geometry: :func:`camera_center`, :func:`look_at`, :func:`rotation_from_angles`,
+  :func:`extrinsics`, :func:`intrinsics`, :func:`normalize` (the object frame);
+- rendering: :class:`Renderer`, :func:`choose_backend`, :class:`RenderError`;
+- sources: :func:`list_models`, :class:`MeshRef`, :class:`SourceError`,
+  :class:`MeshError`, the procedural catalogue (:func:`generate`,
+  :func:`export`, :func:`categories`).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "RenderSpec": "specs", "load_spec": "specs", "spec_from_dict": "specs",
+    "SpecError": "specs", "resolve_spec": "pipeline",
+    "render_dataset": "dataset", "merge_parts": "dataset", "RenderSummary": "dataset",
+    "build_images": "images", "meanshape_dataset": "meanshape",
+    "meanshape_surface": "meanshape",
+    "iter_views": "shards", "iter_samples": "shards", "read_manifest": "shards",
+    "DatasetError": "shards",
+    "camera_center": "cameras", "look_at": "cameras", "rotation_from_angles": "cameras",
+    "extrinsics": "cameras", "intrinsics": "cameras", "normalize": "frame",
+    "Renderer": "render", "choose_backend": "render", "RenderError": "render",
+    "list_models": "sources", "MeshRef": "sources", "SourceError": "sources",
+    "MeshError": "meshes",
+    "generate": "procedural", "export": "procedural", "categories": "procedural",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 's3d_data' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

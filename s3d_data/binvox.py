@@ -225,7 +225,7 @@ def agreement_for(spec, info, scale, translation, voxels):
     info: the loader's info dict (``info["binvox"]`` is the file, relative to
     the source root, that :func:`s3d_data.meshes.load` found beside a
     ShapeNet model; ``info["frame"]["rotation"]`` its frame rotation);
-    scale, translation: from :func:`s3d_data.meshes.normalize`.
+    scale, translation: from :func:`s3d_data.frame.normalize`.
     Returns :func:`compare`'s dict plus ``file``, or {"file", "error"} for
     an unreadable file.
     """

@@ -7,16 +7,26 @@ Exit status: 0 success, 1 some models rejected (the rest is complete),
 from __future__ import annotations
 
 import functools
+import itertools
 import sys
+import time
 from pathlib import Path
 
 import click
 
-from .render import BACKENDS, RenderError
+from . import procedural as catalogue
+from . import shards
+from .dataset import merge_parts, parse_part, render_dataset
+from .files import atomic_write_bytes
+from .images import ImageSourceError, build_images
+from .inspect import contact_sheet
+from .meanshape import meanshape_dataset
 from .meshes import MeshError
+from .pipeline import resolve_spec
+from .render import BACKENDS, RenderError, probe_backend
 from .shards import DatasetError
 from .sources import SourceError
-from .specs import SpecError
+from .specs import SpecError, load_spec
 
 
 def _clean_errors(fn):
@@ -74,9 +84,6 @@ def render(spec, out, limit, workers, backend, seed, source, part, executor, add
     gives the same bytes.  Exits 1 if any model was rejected (listed in the
     manifest with a reason), 2 for bad input, else 0.
     """
-    from .dataset import parse_part, render_dataset
-    from .pipeline import resolve_spec
-    from .specs import load_spec
     try:
         resolved = resolve_spec(load_spec(spec), limit=limit, seed=seed, source=source)
         part = parse_part(part) if part else None
@@ -110,7 +117,6 @@ def _report_rejected(summary):
 def merge(parts, out, overwrite):
     """Join the part folders PARTS... (each OUT/<category> of a `render --part I/N`)
     into one dataset, identical to a single run of the whole spec."""
-    from .dataset import merge_parts
     summary = merge_parts(parts, out, overwrite=overwrite)
     click.echo(summary.line())
     _report_rejected(summary)
@@ -122,7 +128,6 @@ def merge(parts, out, overwrite):
 @_clean_errors
 def meanshape(dataset_dir, backend):
     """Mean shape of DATASET_DIR's train split: meanshape.npy, .obj and .png."""
-    from .dataset import meanshape_dataset
     entry = meanshape_dataset(dataset_dir, backend=backend)
     files = ", ".join(str(dataset_dir / entry[k]) for k in ("path", "obj", "png") if k in entry)
     click.echo(f"mean of {entry['train_models']} train models -> {files}")
@@ -139,9 +144,6 @@ def meanshape(dataset_dir, backend):
 @_clean_errors
 def inspect(dataset_dir, out, models, views, split):
     """Contact sheet of models x views: mask outline green, projected voxels red."""
-    import itertools
-    from . import shards
-    from .inspect import contact_sheet
     try:
         view_ids = tuple(int(v) for v in views.split(","))
     except ValueError:
@@ -153,7 +155,7 @@ def inspect(dataset_dir, out, models, views, split):
         raise DatasetError(f"{dataset_dir}: no samples{' in split ' + split if split else ''}")
     sheet = contact_sheet(samples, view_ids, supersample=ss)
     out = out or Path(dataset_dir) / "inspect.png"
-    shards.atomic_write_bytes(out, shards.encode_png(sheet))
+    atomic_write_bytes(out, shards.encode_png(sheet))
     click.echo(f"{len(samples)} models x {len(view_ids)} views -> {out}")
 
 
@@ -169,7 +171,6 @@ def inspect(dataset_dir, out, models, views, split):
 @_clean_errors
 def procedural(category, count, out, fmt, seed, raw):
     """Export procedural models of CATEGORY as mesh files (with colours)."""
-    from . import procedural as catalogue
     if category not in catalogue.categories():
         raise SpecError(f"unknown procedural category {category!r}; "
                         f"available: {', '.join(catalogue.categories())}")
@@ -180,8 +181,6 @@ def procedural(category, count, out, fmt, seed, raw):
 @main.command()
 def doctor():
     """Report which GL backends work here, rendering a test object with each."""
-    import time
-    from .render import probe_backend
     working = []
     for name in BACKENDS:
         t = time.perf_counter()
@@ -224,7 +223,6 @@ def images(images_dir, masks, category, out, margin, size, pix3d, overwrite, qui
     are stored too (docs/IMAGES.md).  Exits 1 if any input was rejected (listed
     in the manifest with a reason), 2 for bad input or nothing usable, else 0.
     """
-    from .images import ImageSourceError, build_images
     if pix3d is not None and masks is not None:
         raise SpecError("--masks is not used with --pix3d (Pix3D names each mask)")
     if pix3d is None and masks is None:

@@ -8,11 +8,12 @@ record ``.partial/<shard>.json`` have been renamed into place, so a run
 killed at any moment — SIGKILL included — resumes by skipping finished slots.
 The manifest is built from the slot records alone, so a resumed run, a run
 with any number of workers, and merged parts give byte-identical datasets.
+:func:`finalize` is the closing step of every dataset, rendered or made from
+photographs (:mod:`s3d_data.images`).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import sys
@@ -21,41 +22,51 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from . import cameras, shards, sources
+from . import shards, sources
 from .executors import make_executor
-from .meanshape import MeanShapeAccumulator
-from .pipeline import STAGES, package_versions, split_of
-from .render import Renderer, downsample, resolve_backend
+from .files import atomic_write_bytes, file_sha256, package_versions
+from .meanshape import MEANSHAPE, MeanShapeAccumulator, write_meanshape
+from .pipeline import STAGES, split_of
+from .render import resolve_backend
 from .specs import RenderSpec, spec_from_dict
 
-FORMAT = "s3d-dataset/1"
 PARTIAL = ".partial"
-SPLITS = ("train", "val", "test")
+DATA_PACKAGES = ("s3d", "numpy", "scipy", "trimesh", "pyrender", "PyOpenGL", "OpenEXR",
+                 "pillow", "scikit-image")
+"""The packages whose versions shape the data (each manifest's ``versions``)."""
 
 
 @dataclass(frozen=True)
 class Slot:
-    """One planned shard: its split, index and models (MeshRefs in id order)."""
+    """One planned shard: its split, index and items (in id order): MeshRefs
+    of a render, samples of a photographs dataset."""
 
     split: str
     index: int
-    refs: tuple
+    items: tuple
 
     @property
     def name(self) -> str:
         return shards.shard_name(self.split, self.index)
 
 
-def plan_slots(spec: RenderSpec, refs) -> list:
-    """Slots of all ``refs`` (sorted by model id), ordered by shard name."""
-    per_split = {s: [] for s in SPLITS}
-    for ref in sorted(refs, key=lambda r: r.model_id):
-        per_split[split_of(ref.model_id, spec.splits)].append(ref)
-    n = spec.shards.models_per_shard
-    slots = [Slot(s, i // n, tuple(ids[i:i + n]))
-             for s, ids in per_split.items() for i in range(0, len(ids), n)]
+def chunk_slots(items, per_shard: int) -> list:
+    """Slots of ``items``, (split, id, item) triples: per split, consecutive
+    runs of ``per_shard`` items in id order; ordered by shard name."""
+    per_split = {s: [] for s in shards.SPLITS}
+    for split, _, item in sorted(items, key=lambda t: t[1]):
+        per_split[split].append(item)
+    slots = [Slot(s, i // per_shard, tuple(its[i:i + per_shard]))
+             for s, its in per_split.items() for i in range(0, len(its), per_shard)]
     return sorted(slots, key=lambda sl: sl.name)
+
+
+def plan_slots(spec: RenderSpec, refs) -> list:
+    """Slots of all ``refs`` (MeshRefs), ordered by shard name."""
+    return chunk_slots([(split_of(r.model_id, spec.splits), r.model_id, r) for r in refs],
+                       spec.shards.models_per_shard)
 
 
 def parse_part(text: str):
@@ -102,7 +113,7 @@ def _read_records(dataset_dir: Path, digest: str, verified=frozenset()):
         if entry is not None:
             tar = dataset_dir / entry["path"]
             if not tar.is_file() or (rec["slot"] not in verified
-                                     and shards.file_sha256(tar) != entry["sha256"]):
+                                     and file_sha256(tar) != entry["sha256"]):
                 continue
         out[rec["slot"]] = rec
     return out
@@ -198,7 +209,7 @@ def _prepare(dataset_dir: Path, spec: RenderSpec, overwrite: bool) -> bool:
         stale.unlink(missing_ok=True)
     spec_file = dataset_dir / PARTIAL / "spec.json"
     if not spec_file.exists():
-        shards.atomic_write_bytes(spec_file, shards.encode_json(
+        atomic_write_bytes(spec_file, shards.encode_json(
             {"spec_sha256": digest, "spec": spec.to_dict()}))
     return False
 
@@ -226,7 +237,7 @@ def render_dataset(spec: RenderSpec, out_dir, *, workers: int = 1, backend: str 
     digest = spec.digest()
     done = _read_records(dataset_dir, digest)
     todo = [sl for sl in mine if sl.name not in done]
-    skipped = sum(len(sl.refs) for sl in mine if sl.name in done)
+    skipped = sum(len(sl.items) for sl in mine if sl.name in done)
 
     start = time.perf_counter()
     stage_times = dict.fromkeys(STAGES, 0.0)
@@ -235,13 +246,13 @@ def render_dataset(spec: RenderSpec, out_dir, *, workers: int = 1, backend: str 
     if todo:
         backend_name = resolve_backend(backend)
         runner = make_executor(executor, spec, backend_name, workers, address)
-        flat = [ref for sl in todo for ref in sl.refs]
+        flat = [ref for sl in todo for ref in sl.items]
         bar = _progress(len(flat), spec.category, progress, initial=0)
         results = runner.map(flat)
         try:
             for sl in todo:
                 batch = []
-                for _ in sl.refs:
+                for _ in sl.items:
                     res = next(results)
                     batch.append(res)
                     for k, v in res.times.items():
@@ -268,7 +279,9 @@ def render_dataset(spec: RenderSpec, out_dir, *, workers: int = 1, backend: str 
                              agg["median_coverage"], seconds, backend_name or _backend_of(recs),
                              skipped_models=skipped, complete=False, missing_slots=len(missing),
                              times=stage_times)
-    manifest = finalize(dataset_dir, spec, [done[sl.name] for sl in slots])
+    records = [done[sl.name] for sl in slots]
+    manifest = finalize(dataset_dir, records, spec.voxels.resolution,
+                        _render_fields(spec, records))
     agreement = manifest["agreement"]
     return RenderSummary(dataset_dir, rendered, rendered * spec.camera.n_views,
                          manifest["rejected"], manifest["flagged"], agreement["median_iou"],
@@ -280,16 +293,21 @@ def _backend_of(records):
     return records[0].get("backend", "") if records else ""
 
 
+def write_slot(dataset_dir: Path, slot: Slot, samples) -> dict | None:
+    """Write a slot's shard of ``samples`` (their shard members) and return
+    its manifest entry; with no samples, remove the shard (None)."""
+    rel = f"{shards.SHARD_DIR}/{slot.name}"
+    if not samples:
+        (dataset_dir / rel).unlink(missing_ok=True)
+        return None
+    digest = shards.write_shard(dataset_dir / rel, samples)
+    return {"path": rel, "split": slot.split, "models": len(samples), "sha256": digest}
+
+
 def _finish_slot(dataset_dir: Path, spec: RenderSpec, slot: Slot, results, backend, gl_renderer):
     """Write a slot's shard (if any model succeeded) and then its record."""
     ok = [r for r in results if r.error is None]
-    entry = None
-    if ok:
-        rel = f"{shards.SHARD_DIR}/{slot.name}"
-        digest = shards.write_shard(dataset_dir / rel, [r.files for r in ok])
-        entry = {"path": rel, "split": slot.split, "models": len(ok), "sha256": digest}
-    else:
-        (dataset_dir / shards.SHARD_DIR / slot.name).unlink(missing_ok=True)
+    entry = write_slot(dataset_dir, slot, [r.files for r in ok])
     models = {}
     for r in ok:
         info = {"split": r.split, "shard": slot.name, "iou": r.iou, "coverage": r.coverage,
@@ -307,7 +325,7 @@ def _finish_slot(dataset_dir: Path, spec: RenderSpec, slot: Slot, results, backe
         "rejected": [{"model_id": r.model_id, "file": r.file, "reason": r.error}
                      for r in results if r.error is not None],
     }
-    shards.atomic_write_bytes(_record_path(dataset_dir, slot.name), shards.encode_json(record))
+    atomic_write_bytes(_record_path(dataset_dir, slot.name), shards.encode_json(record))
 
 
 def _aggregate(records):
@@ -331,34 +349,17 @@ def _aggregate(records):
     }
 
 
-def finalize(dataset_dir: Path, spec: RenderSpec, records) -> dict:
-    """Mean shape and manifest from finished slot records (all slots)."""
-    entries = [rec["shard"] for rec in records if rec["shard"] is not None]
-    counts = dict.fromkeys(SPLITS, 0)
-    models = {}
-    for rec in records:
-        for mid, info in rec["models"].items():
-            counts[info["split"]] += 1
-            models[mid] = info
-    mean = MeanShapeAccumulator(spec.voxels.resolution)
-    for entry in entries:
-        if entry["split"] == "train":
-            for key, fields in shards.iter_members(dataset_dir / entry["path"]):
-                mean.add(shards.decode_npy(fields["voxels.npy"]))
-    meanshape = write_meanshape(dataset_dir, mean) if mean.count else None
+def _render_fields(spec: RenderSpec, records) -> dict:
+    """What a rendered dataset's manifest holds besides :func:`finalize`'s part."""
     agg = _aggregate(records)
-    manifest = {
-        "format": FORMAT,
+    fields = {
         "category": spec.category,
         "seed": spec.seed,
         "spec": spec.to_dict(),
         "spec_sha256": spec.digest(),
-        "versions": package_versions(),
         "backend": _backend_of(records),
         "gl_renderer": next((r["gl_renderer"] for r in records if r.get("gl_renderer")), None),
         "views_per_model": spec.camera.n_views,
-        "counts": counts,
-        "shards": sorted(entries, key=lambda e: e["path"]),
         "rejected": agg["rejected"],
         "flagged": agg["flagged"],
         "agreement": {
@@ -367,11 +368,40 @@ def finalize(dataset_dir: Path, spec: RenderSpec, records) -> dict:
             "definition": "per view, soft IoU sum(min)/sum(max) and coverage sum(min)/sum(mask) "
                           "between the stored mask and the projected stored voxels",
         },
-        "meanshape": meanshape,
-        "models": models,
     }
     if agg["binvox"] is not None:
-        manifest["binvox_agreement"] = agg["binvox"]
+        fields["binvox_agreement"] = agg["binvox"]
+    return fields
+
+
+def finalize(dataset_dir: Path, records, resolution: int, fields: dict) -> dict:
+    """The closing step of a dataset, from its finished slot records (all
+    slots; each with its ``shard`` entry or None and its ``models``): the
+    mean shape of the train shards' voxels (``meanshape.npy``, or none where
+    no train sample has voxels), the shards no longer listed removed, and
+    the manifest: format, versions, counts, shards, meanshape and models,
+    with ``fields`` (spec, category, rejected and flagged inputs, ... of the
+    kind of dataset).  Returns the manifest."""
+    entries = [rec["shard"] for rec in records if rec["shard"] is not None]
+    counts = dict.fromkeys(shards.SPLITS, 0)
+    models = {}
+    for rec in records:
+        for mid, info in rec["models"].items():
+            counts[info["split"]] += 1
+            models[mid] = info
+    mean = MeanShapeAccumulator(resolution)
+    for entry in entries:
+        if entry["split"] == "train":
+            for _, members in shards.iter_members(dataset_dir / entry["path"]):
+                if "voxels.npy" in members:
+                    mean.add(shards.decode_npy(members["voxels.npy"]))
+    meanshape = write_meanshape(dataset_dir, mean) if mean.count else None
+    if meanshape is None:
+        for old in (MEANSHAPE, "meanshape.obj", "meanshape.png"):
+            (dataset_dir / old).unlink(missing_ok=True)
+    manifest = {"format": shards.FORMAT, "versions": package_versions(DATA_PACKAGES),
+                "counts": counts, "shards": sorted(entries, key=lambda e: e["path"]),
+                "meanshape": meanshape, "models": models, **fields}
     # Shards no longer planned (an earlier, larger run) go before the manifest lands.
     listed = {Path(e["path"]).name for e in entries}
     for old in (dataset_dir / shards.SHARD_DIR).glob("*.tar"):
@@ -382,16 +412,7 @@ def finalize(dataset_dir: Path, spec: RenderSpec, records) -> dict:
     return manifest
 
 
-def write_meanshape(dataset_dir: Path, mean: MeanShapeAccumulator):
-    """Write ``meanshape.npy`` atomically; returns its manifest entry."""
-    data = shards.encode_npy(mean.value())
-    shards.atomic_write_bytes(dataset_dir / "meanshape.npy", data)
-    return {"path": "meanshape.npy", "train_models": mean.count,
-            "sha256": hashlib.sha256(data).hexdigest()}
-
-
 def _progress(total, desc, enabled, initial=0):
-    from tqdm import tqdm
     return tqdm(total=total, initial=initial, desc=desc, unit="model", disable=not enabled,
                 dynamic_ncols=True, file=sys.stderr)
 
@@ -432,82 +453,12 @@ def merge_parts(part_dirs, out_dir, overwrite: bool = False) -> RenderSummary:
     for sl in slots:
         src_dir, rec = records[sl.name]
         if rec["shard"] is not None and src_dir.resolve() != dataset_dir.resolve():
-            shards.atomic_write_bytes(dataset_dir / rec["shard"]["path"],
-                                      (src_dir / rec["shard"]["path"]).read_bytes())
+            atomic_write_bytes(dataset_dir / rec["shard"]["path"],
+                               (src_dir / rec["shard"]["path"]).read_bytes())
         final.append(rec)
-    manifest = finalize(dataset_dir, spec, final)
+    manifest = finalize(dataset_dir, final, spec.voxels.resolution, _render_fields(spec, final))
     n = sum(manifest["counts"].values())
     a = manifest["agreement"]
     return RenderSummary(dataset_dir, n, n * spec.camera.n_views, manifest["rejected"],
                          manifest["flagged"], a["median_iou"], a["median_coverage"],
                          time.perf_counter() - start, manifest["backend"])
-
-
-# ---------------------------------------------------------------- mean shape
-
-def meanshape_dataset(dataset_dir, backend: str = "auto", views: int = 4):
-    """Recompute a dataset's mean shape from its train shards and write
-    ``meanshape.npy``, ``meanshape.obj`` (marching cubes at 0.5, or at half
-    the maximum where nothing reaches 0.5; the entry's ``level``) and
-    ``meanshape.png`` (``views`` rendered views of that surface).
-
-    Returns {"path", "train_models", "sha256", "obj", "png"} as stored in the manifest.
-    """
-    dataset_dir = Path(dataset_dir)
-    manifest = shards.read_manifest(dataset_dir)
-    mean = MeanShapeAccumulator(manifest["spec"]["voxels"]["resolution"])
-    for sample in shards.iter_samples(dataset_dir, "train"):
-        mean.add(sample["voxels"])
-    if not mean.count:
-        raise shards.DatasetError(f"{dataset_dir}: the train split is empty; render more models")
-    entry = write_meanshape(dataset_dir, mean)
-    pictured = meanshape_surface(mean.value(), backend=backend, views=views)
-    if pictured is not None:
-        level, obj, png = pictured
-        entry["level"] = level
-        shards.atomic_write_bytes(dataset_dir / "meanshape.obj", obj)
-        entry["obj"] = "meanshape.obj"
-        shards.atomic_write_bytes(dataset_dir / "meanshape.png", png)
-        entry["png"] = "meanshape.png"
-    manifest["meanshape"] = entry
-    shards.write_manifest(dataset_dir, manifest)
-    return entry
-
-
-def meanshape_surface(value, backend: str = "auto", views: int = 4):
-    """The surface of a mean shape and its picture, or None if it is empty.
-
-    value: (N, N, N) float in [0, 1], indexed [x, y, z].  Returns (level,
-    OBJ bytes, PNG bytes of ``views`` rendered views): marching cubes at 0.5,
-    or at half the maximum where nothing reaches 0.5 (a varied category).
-    """
-    import trimesh
-    from .meanshape import occupancy_surface
-    level = 0.5 if value.max() >= 0.5 else round(float(value.max()) / 2, 3)
-    verts, faces = occupancy_surface(value, level)
-    if not len(faces):
-        return None
-    surface = trimesh.Trimesh(verts, faces, process=False)
-    strip = render_turntable(surface, backend=backend, views=views)
-    return level, surface.export(file_type="obj").encode(), shards.encode_png(strip)
-
-
-def render_turntable(mesh, backend="auto", views=4, size=128, elevation=20.0,
-                     color=(0.7, 0.7, 0.75)):
-    """(size, views * size, 3) uint8 strip of ``mesh`` seen from ``views``
-    azimuths at ``elevation`` degrees, with the default camera of CONVENTIONS."""
-    import trimesh
-    rgba = np.round(np.append(color, 1.0) * 255).astype(np.uint8)
-    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False,
-                           vertex_colors=np.tile(rgba, (len(mesh.vertices), 1)))
-    azs = np.arange(views) * 360.0 / views + 30.0
-    K = cameras.intrinsics(size, 52.0)
-    Rs, ts = zip(*(cameras.extrinsics(a, elevation, 2.0) for a in azs))
-    renderer = Renderer(size, 2, backend)
-    try:
-        color_hi, depth_hi = renderer.render(mesh, K, np.stack(Rs), np.stack(ts), zfar=3.0,
-                                             smooth=True)
-    finally:
-        renderer.close()
-    rgb, _, _ = downsample(color_hi, depth_hi, 2)
-    return np.concatenate(list(rgb), axis=1)

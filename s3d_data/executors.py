@@ -14,11 +14,14 @@ a mesh library), is rejected with that reason and the worker is replaced.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import time
 from collections import deque
 from multiprocessing.connection import wait
 
-from .render import RenderError
+from .pipeline import ModelResult, process_model, split_of
+from .render import Renderer, RenderError
+from .specs import spec_from_dict
 
 # Models handed out ahead of the oldest unfinished one, per worker: bounds the
 # results held back for ordering.
@@ -26,16 +29,12 @@ _AHEAD = 4
 
 
 def _timeout_result(ref, spec, reason):
-    from .pipeline import ModelResult, split_of
     return ModelResult(ref.model_id, split_of(ref.model_id, spec.splits), error=reason,
                        file=ref.path)
 
 
 def _worker_main(conn, spec_dict, backend):
     """Worker process: start GL, then process refs until told to stop."""
-    from .pipeline import process_model
-    from .render import Renderer
-    from .specs import spec_from_dict
     try:
         spec = spec_from_dict(spec_dict)
         renderer = Renderer(spec.image.size, spec.image.supersample, backend)
@@ -153,7 +152,7 @@ class RayExecutor:
 
     def __init__(self, spec, backend: str, workers: int = 1, address: str | None = None):
         try:
-            import ray
+            import ray  # optional (pip install 's3d[cluster]'): only --executor ray needs it
         except ImportError:
             raise RenderError("the Ray executor needs Ray: pip install 's3d[cluster]' "
                               "(or pip install ray)") from None
@@ -167,10 +166,8 @@ class RayExecutor:
         @ray.remote(num_cpus=1)
         class RenderActor:
             def __init__(self, spec_dict, backend):
-                import os
+                # In the actor's own process: its GL platform before anything binds one.
                 os.environ["PYOPENGL_PLATFORM"] = backend
-                from .render import Renderer
-                from .specs import spec_from_dict
                 self.spec = spec_from_dict(spec_dict)
                 self.renderer = Renderer(self.spec.image.size, self.spec.image.supersample, backend)
 
@@ -178,7 +175,6 @@ class RayExecutor:
                 return self.renderer.gl_renderer
 
             def process(self, ref):
-                from .pipeline import process_model
                 return process_model(ref, self.spec, self.renderer)
 
         return RenderActor

@@ -37,13 +37,18 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
 import numpy as np
+from PIL import Image, ImageOps
+from tqdm import tqdm
 
-from . import cameras, shards
-from .sources import SourceError, _unique_ids, folder_model_id
-from .specs import RenderSpec
+from . import cameras, meshes, shards
+from .agreement import agreement, voxel_silhouette
+from .dataset import PARTIAL, chunk_slots, finalize, write_slot
+from .frame import normalize
+from .pipeline import Sample, split_of
+from .sources import MeshRef, SourceError, _unique_ids, folder_model_id, safe_id
+from .specs import RenderSpec, SourceSpec
+from .voxelize import voxelize
 
-FORMAT = "s3d-dataset/1"
-SPLITS = ("train", "val", "test")
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 """Files of IMAGES_DIR taken as photos (case-insensitive); others are ignored."""
 MASK_EXTENSIONS = (".png", ".bmp", ".tif", ".tiff", ".webp", ".jpg", ".jpeg")
@@ -100,7 +105,6 @@ def network_camera(size: int = 64) -> dict:
 # ---------------------------------------------------------------- reading
 
 def _open(path: Path, what: str, rel: str):
-    from PIL import Image
     try:
         img = Image.open(path)
         img.load()
@@ -113,7 +117,6 @@ def _open(path: Path, what: str, rel: str):
 
 def _to_rgb(img):
     """RGB PIL image of any mode (alpha composited on white, 16-bit scaled)."""
-    from PIL import Image
     if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
         a = np.asarray(img, dtype=np.float64)
         top = 255.0 if a.max() <= 255 else (65535.0 if a.max() <= 65535 else a.max())
@@ -170,7 +173,6 @@ def read_pair(photo_path: Path, mask_path: Path, photo_rel: str, mask_rel: str):
 
     The photo is turned upright by its EXIF orientation unless only the
     unturned photo matches the mask's size (a segmenter that ignored EXIF)."""
-    from PIL import ImageOps
     photo = _open(photo_path, "image", photo_rel)
     mask_img = _open(mask_path, "mask", mask_rel)
     try:
@@ -256,7 +258,6 @@ def warp(rgb, mask, H, size: int = 64, supersample: int = SUPERSAMPLE):
     photos).  Outside the photo: white, mask 0.
     Returns rgb (size, size, 3) uint8 and mask (size, size) float32.
     """
-    from PIL import Image
     W, Hh = rgb.size
     x, y, front = _sample_points(H, size, supersample)
     inside = front & (x >= 0) & (x < W) & (y >= 0) & (y < Hh)
@@ -312,7 +313,7 @@ def pix3d_camera(ann, width, height, scale, translation):
     left, y up, z forward (its Blender camera at the origin, turned 180 deg
     about y), ``f = focal_length / 32 * width`` pixels, principal point at
     the image centre.  Our object frame: ``x_obj = scale * x_model + translation``
-    (:func:`s3d_data.meshes.normalize`).  Returns K_full (3, 3) of the photo
+    (:func:`s3d_data.frame.normalize`).  Returns K_full (3, 3) of the photo
     and R0 (3, 3), t0 (3,) with ``x_cam = R0 @ x_obj + t0`` in OpenCV axes,
     in object units (the camera frame scaled by ``scale``, which leaves the
     projection unchanged).
@@ -550,7 +551,6 @@ class _Models:
     or the BadInput that made it unusable; None where the file is absent."""
 
     def __init__(self, root: Path, category: str, resolution: int, close_holes: int):
-        from .specs import SourceSpec
         self.root = root
         self.spec = RenderSpec(category=category,
                                source=SourceSpec(type="folder", path=str(root)))
@@ -566,9 +566,6 @@ class _Models:
         return out
 
     def _load(self, rel):
-        from . import meshes
-        from .sources import MeshRef
-        from .voxelize import voxelize
         try:
             path = _inside_root(self.root, rel)
         except BadInput as e:
@@ -580,7 +577,7 @@ class _Models:
         try:
             mesh, info = meshes.load(ref, self.spec)
             info.pop("repair_seconds", None)
-            mesh, scale, translation = meshes.normalize(mesh)
+            mesh, scale, translation = normalize(mesh)
             vox = voxelize(mesh.vertices, mesh.faces, self.resolution, self.close_holes)
         except meshes.MeshError as e:
             return BadInput(f"model: {e.reason}", e.file or rel)
@@ -594,14 +591,13 @@ class _Models:
 # ---------------------------------------------------------------- one sample
 
 @dataclass
-class SampleResult:
-    key: str
-    split: str
-    files: dict | None = None
+class SampleResult(Sample):
+    """One photograph (or Pix3D annotation) made into a sample, or rejected."""
+
     info: dict = field(default_factory=dict)
+    """Its entry of the manifest's ``models``."""
     voxels: np.ndarray | None = None
-    error: str | None = None
-    file: str | None = None
+    """(N, N, N) bool of a Pix3D sample with its model, else None."""
 
 
 def _photo_sample(item, split, category, size, margin):
@@ -630,7 +626,6 @@ def _photo_sample(item, split, category, size, margin):
 def make_sample(item: Item, category: str, size: int, margin: float, splits, net,
                 models: _Models | None = None) -> SampleResult:
     """One item -> shard files (or the reason it is rejected)."""
-    from .pipeline import split_of
     split = split_of(item.split_id, splits)
     res = SampleResult(item.key, split)
     try:
@@ -668,7 +663,6 @@ def _sample(item, split, category, size, margin, net, models):
 
 def _posed(item, loaded, meta, info, view, rgb_img, mask_full, size, net):
     """Fill a Pix3D sample with its model's voxels and the annotated pose."""
-    from .agreement import agreement, voxel_silhouette
     vox, scale, translation, mesh_info = loaded
     missing = [k for k in _POSE_KEYS if k not in item.ann]
     if missing:
@@ -743,7 +737,7 @@ class ImagesSummary:
     other_category: int = 0
 
     def line(self) -> str:
-        counts = ", ".join(f"{s} {self.counts.get(s, 0)}" for s in SPLITS)
+        counts = ", ".join(f"{s} {self.counts.get(s, 0)}" for s in shards.SPLITS)
         extra = ""
         if self.filtered or self.other_category:
             extra = f", {len(self.filtered)} filtered"
@@ -775,8 +769,8 @@ def _params(category, size, margin, source):
 
 
 def _prepare_out(dataset_dir: Path, overwrite: bool):
-    """Refuse to replace a rendered dataset (or an unfinished render) without --overwrite."""
-    from .dataset import PARTIAL
+    """Refuse to replace a rendered dataset (or an unfinished render) without
+    --overwrite; then an empty shard folder (stale temporary files removed)."""
     man = dataset_dir / shards.MANIFEST
     if man.is_file() and not overwrite:
         try:
@@ -792,6 +786,79 @@ def _prepare_out(dataset_dir: Path, overwrite: bool):
             raise shards.DatasetError(f"{dataset_dir} holds an unfinished render; pass "
                                       "--overwrite to discard it, or choose another --out")
         shutil.rmtree(dataset_dir / PARTIAL)
+    (dataset_dir / shards.SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    for stale in (dataset_dir / shards.SHARD_DIR).glob(".*.tmp-*"):
+        stale.unlink(missing_ok=True)
+
+
+def _inputs(images_dir: Path, out_dir: Path, category: str, masks_dir, pix3d):
+    """(items, the manifest's source entry, inputs rejected already,
+    filtered annotations, annotations of other categories)."""
+    if pix3d is not None:
+        items, filtered, rejected, counts = pix3d_items(images_dir, Path(pix3d), category)
+        source = {"type": "pix3d", "root": str(images_dir), "annotations": str(pix3d),
+                  "filter": {"truncated": False, "occluded": False,
+                             "max_inplane_rotation_deg": MAX_INPLANE_DEG},
+                  "annotations_total": counts["annotations"],
+                  "other_category": counts["other_category"]}
+        return items, source, rejected, filtered, counts["other_category"]
+    if masks_dir is None:
+        raise ImageSourceError("--masks MASKS_DIR is needed (or --pix3d pix3d.json)")
+    items = photo_items(images_dir, Path(masks_dir), exclude=[out_dir])
+    return items, {"type": "photos", "images": str(images_dir), "masks": str(masks_dir)}, [], [], 0
+
+
+def _pix3d_agreement(posed) -> dict:
+    """The manifest's ``agreement`` of the Pix3D samples with a model."""
+    thresholds = RenderSpec().agreement
+
+    def median(key):
+        values = [r.info[key] for r in posed]
+        return float(np.median(values)) if values else None
+
+    return {
+        "samples": len(posed),
+        "min_iou": thresholds.min_iou, "min_coverage": thresholds.min_coverage,
+        "median_iou": median("iou"), "median_coverage": median("coverage"),
+        "median_iou_exact": median("iou_exact"),
+        "median_coverage_exact": median("coverage_exact"),
+        "definition": "Pix3D samples with a model: soft IoU sum(min)/sum(max) and coverage "
+                      "sum(min)/sum(mask) between the stored mask and the stored voxels "
+                      "projected through camera.json's K, R, t (and, _exact, through "
+                      "meta.json's pose.K_exact, R, pose.t_exact); a sample whose exact "
+                      "IoU or coverage is under min_iou / min_coverage is flagged",
+    }
+
+
+def _manifest_fields(params: dict, ok, rejected, filtered, pix3d: bool) -> dict:
+    """What a photographs dataset's manifest holds besides :func:`finalize`'s part."""
+    posed = [r for r in ok if r.info.get("pose")]
+    with_mean = any(r.split == "train" and r.voxels is not None for r in ok)
+    fields = {
+        "image_only": len(posed) < len(ok) or not with_mean,
+        "category": params["category"],
+        "spec": params,
+        "spec_sha256": hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest(),
+        "backend": None,
+        "gl_renderer": None,
+        "views_per_model": 1,
+        "rejected": rejected,
+        "filtered": filtered,
+        "flagged": sorted(r.model_id for r in posed if r.info.get("flagged")),
+    }
+    if pix3d:
+        fields["agreement"] = _pix3d_agreement(posed)
+    return fields
+
+
+def _write_shards(dataset_dir: Path, ok, per_shard: int) -> list:
+    """Shards of the samples ``ok``; returns the slot records :func:`finalize` reads."""
+    records = []
+    for slot in chunk_slots([(r.split, r.model_id, r) for r in ok], per_shard):
+        entry = write_slot(dataset_dir, slot, [r.files for r in slot.items])
+        records.append({"shard": entry, "models": {
+            r.model_id: {"split": slot.split, "shard": slot.name, **r.info} for r in slot.items}})
+    return records
 
 
 def build_images(images_dir, out_dir, category: str, masks_dir=None, pix3d=None,
@@ -808,9 +875,6 @@ def build_images(images_dir, out_dir, category: str, masks_dir=None, pix3d=None,
     shape (where train samples have voxels) and the manifest, and returns the
     summary; ``summary.rejected`` lists what could not be used and why.
     """
-    from .dataset import write_meanshape
-    from .meanshape import MeanShapeAccumulator
-    from .sources import safe_id
     start = time.perf_counter()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     if not category or safe_id(category) != category:
@@ -819,28 +883,13 @@ def build_images(images_dir, out_dir, category: str, masks_dir=None, pix3d=None,
         raise ImageSourceError(f"margin {margin}: must be in [0, 10]")
     if not 8 <= size <= 1024:
         raise ImageSourceError(f"size {size}: must be in [8, 1024]")
-    dataset_dir = out_dir / category
-    filtered, rejected, other = [], [], 0
+    items, source, rejected, filtered, other = _inputs(images_dir, out_dir, category, masks_dir,
+                                                       pix3d)
+    spec = RenderSpec(category=category)
     models = None
     if pix3d is not None:
-        items, filtered, rejected, counts = pix3d_items(images_dir, Path(pix3d), category)
-        other = counts["other_category"]
-        source = {"type": "pix3d", "root": str(images_dir), "annotations": str(pix3d),
-                  "filter": {"truncated": False, "occluded": False,
-                             "max_inplane_rotation_deg": MAX_INPLANE_DEG},
-                  "annotations_total": counts["annotations"], "other_category": other}
-    else:
-        if masks_dir is None:
-            raise ImageSourceError("--masks MASKS_DIR is needed (or --pix3d pix3d.json)")
-        items = photo_items(images_dir, Path(masks_dir), exclude=[out_dir])
-        source = {"type": "photos", "images": str(images_dir), "masks": str(masks_dir)}
-    params = _params(category, size, margin, source)
-    net = network_camera(size)
-    spec = RenderSpec(category=category)
-    if pix3d is not None:
         models = _Models(images_dir, category, spec.voxels.resolution, spec.voxels.close_holes)
-
-    from tqdm import tqdm
+    net = network_camera(size)
     results = []
     with tqdm(total=len(items), desc=category, unit="photo", disable=not progress,
               dynamic_ncols=True, file=sys.stderr) as bar:
@@ -848,7 +897,7 @@ def build_images(images_dir, out_dir, category: str, masks_dir=None, pix3d=None,
             results.append(make_sample(item, category, size, margin, spec.splits, net, models))
             bar.update(1)
     ok = [r for r in results if r.error is None]
-    rejected = rejected + [{"model_id": r.key, "file": r.file, "reason": r.error}
+    rejected = rejected + [{"model_id": r.model_id, "file": r.file, "reason": r.error}
                            for r in results if r.error is not None]
     rejected.sort(key=lambda r: (r["model_id"] or "", r["file"] or ""))
     if not ok:
@@ -857,80 +906,12 @@ def build_images(images_dir, out_dir, category: str, masks_dir=None, pix3d=None,
             f"{'annotations left after the filter' if pix3d is not None else 'photos'} "
             "could be used" + (f" ({len(filtered)} filtered)" if filtered else ""), rejected)
 
+    dataset_dir = out_dir / category
     _prepare_out(dataset_dir, overwrite)
-    (dataset_dir / shards.SHARD_DIR).mkdir(parents=True, exist_ok=True)
-    for stale in (dataset_dir / shards.SHARD_DIR).glob(".*.tmp-*"):
-        stale.unlink(missing_ok=True)
-    per_shard = spec.shards.models_per_shard
-    entries, model_info = [], {}
-    counts = dict.fromkeys(SPLITS, 0)
-    mean = MeanShapeAccumulator(spec.voxels.resolution)
-    for split in SPLITS:
-        mine = [r for r in ok if r.split == split]
-        counts[split] = len(mine)
-        for i in range(0, len(mine), per_shard):
-            chunk = mine[i:i + per_shard]
-            name = shards.shard_name(split, i // per_shard)
-            rel = f"{shards.SHARD_DIR}/{name}"
-            digest = shards.write_shard(dataset_dir / rel, [r.files for r in chunk])
-            entries.append({"path": rel, "split": split, "models": len(chunk), "sha256": digest})
-            for r in chunk:
-                model_info[r.key] = {"split": split, "shard": name, **r.info}
-                if split == "train" and r.voxels is not None:
-                    mean.add(r.voxels)
-    meanshape = write_meanshape(dataset_dir, mean) if mean.count else None
-    if meanshape is None:
-        for old in ("meanshape.npy", "meanshape.obj", "meanshape.png"):
-            (dataset_dir / old).unlink(missing_ok=True)
-    listed = {Path(e["path"]).name for e in entries}
-    for old in (dataset_dir / shards.SHARD_DIR).glob("*.tar"):
-        if old.name not in listed:
-            old.unlink()
-    posed = [r for r in ok if r.info.get("pose")]
-    ious = [r.info["iou"] for r in posed]
-    covs = [r.info["coverage"] for r in posed]
-    ious_x = [r.info["iou_exact"] for r in posed]
-    covs_x = [r.info["coverage_exact"] for r in posed]
-    image_only = len(posed) < len(ok) or meanshape is None
-    blob = json.dumps(params, sort_keys=True).encode()
-    manifest = {
-        "format": FORMAT,
-        "image_only": image_only,
-        "category": category,
-        "spec": params,
-        "spec_sha256": hashlib.sha256(blob).hexdigest(),
-        "versions": _versions(),
-        "backend": None,
-        "gl_renderer": None,
-        "views_per_model": 1,
-        "counts": counts,
-        "shards": sorted(entries, key=lambda e: e["path"]),
-        "rejected": rejected,
-        "filtered": filtered,
-        "flagged": sorted(r.key for r in posed if r.info.get("flagged")),
-        "meanshape": meanshape,
-        "models": model_info,
-    }
-    if pix3d is not None:
-        thresholds = RenderSpec().agreement
-        manifest["agreement"] = {
-            "samples": len(posed),
-            "min_iou": thresholds.min_iou, "min_coverage": thresholds.min_coverage,
-            "median_iou": float(np.median(ious)) if ious else None,
-            "median_coverage": float(np.median(covs)) if covs else None,
-            "median_iou_exact": float(np.median(ious_x)) if ious_x else None,
-            "median_coverage_exact": float(np.median(covs_x)) if covs_x else None,
-            "definition": "Pix3D samples with a model: soft IoU sum(min)/sum(max) and coverage "
-                          "sum(min)/sum(mask) between the stored mask and the stored voxels "
-                          "projected through camera.json's K, R, t (and, _exact, through "
-                          "meta.json's pose.K_exact, R, pose.t_exact); a sample whose exact "
-                          "IoU or coverage is under min_iou / min_coverage is flagged",
-        }
-    shards.write_manifest(dataset_dir, manifest)
-    return ImagesSummary(dataset_dir, len(ok), counts, rejected, filtered, len(posed),
-                         time.perf_counter() - start, other_category=other)
-
-
-def _versions():
-    from .pipeline import package_versions
-    return package_versions()
+    records = _write_shards(dataset_dir, ok, spec.shards.models_per_shard)
+    fields = _manifest_fields(_params(category, size, margin, source), ok, rejected, filtered,
+                              pix3d is not None)
+    manifest = finalize(dataset_dir, records, spec.voxels.resolution, fields)
+    return ImagesSummary(dataset_dir, len(ok), manifest["counts"], rejected, filtered,
+                         sum(1 for r in ok if r.info.get("pose")), time.perf_counter() - start,
+                         other_category=other)

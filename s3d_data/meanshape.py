@@ -1,9 +1,22 @@
-"""Per-category mean shape: the mean of the train split's voxel grids, and
-its surface for pictures."""
+"""Per-category mean shape: the mean of the train split's voxel grids
+(``meanshape.npy``), its surface (``meanshape.obj``) and a picture of it
+(``meanshape.png``)."""
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
+import trimesh
+from skimage.measure import marching_cubes
+
+from . import cameras, shards
+from .files import atomic_write_bytes
+from .render import Renderer
+from .specs import CameraSpec
+
+MEANSHAPE = "meanshape.npy"
 
 
 class MeanShapeAccumulator:
@@ -45,7 +58,6 @@ def occupancy_surface(grid, level=0.5):
     Returns (vertices (V, 3) float64, faces (F, 3) int64), outward oriented;
     empty arrays if no cell reaches ``level``.
     """
-    from skimage.measure import marching_cubes
     grid = np.asarray(grid, dtype=np.float32)
     n = grid.shape[0]
     if grid.max() < level or grid.min() >= level:
@@ -55,3 +67,76 @@ def occupancy_surface(grid, level=0.5):
     verts = (verts - 1 + 0.5) / n - 0.5
     # skimage orients faces towards increasing values (inwards): flip them.
     return verts.astype(np.float64), faces[:, ::-1].astype(np.int64)
+
+
+def meanshape_surface(value, backend: str = "auto", views: int = 4):
+    """The surface of a mean shape and its picture, or None if it is empty.
+
+    value: (N, N, N) float in [0, 1], indexed [x, y, z].  Returns (level,
+    OBJ bytes, PNG bytes of ``views`` rendered views): marching cubes at 0.5,
+    or at half the maximum where nothing reaches 0.5 (a varied category).
+    """
+    level = 0.5 if value.max() >= 0.5 else round(float(value.max()) / 2, 3)
+    verts, faces = occupancy_surface(value, level)
+    if not len(faces):
+        return None
+    strip = render_turntable(verts, faces, backend=backend, views=views)
+    obj = trimesh.Trimesh(verts, faces, process=False).export(file_type="obj")
+    return level, obj.encode(), shards.encode_png(strip)
+
+
+def render_turntable(vertices, faces, backend="auto", views=4, size=128, elevation=20.0,
+                     color=(0.7, 0.7, 0.75)):
+    """(size, views * size, 3) uint8 strip of a surface seen from ``views``
+    azimuths at ``elevation`` degrees, through the default camera of the
+    render specs (:class:`~s3d_data.specs.CameraSpec`); color: RGB in [0, 1]."""
+    cam = CameraSpec()
+    azs = np.arange(views) * 360.0 / views + 30.0
+    K = cameras.intrinsics(size, cam.fov_deg)
+    Rs, ts = zip(*(cameras.extrinsics(a, elevation, cam.distance) for a in azs))
+    renderer = Renderer(size, 2, backend)
+    try:
+        rgb = renderer.surface_views(vertices, faces, np.asarray(color) * 255, K, np.stack(Rs),
+                                     np.stack(ts), smooth=True, zfar=cam.distance + 1.0)
+    finally:
+        renderer.close()
+    return np.concatenate(list(rgb), axis=1)
+
+
+# ---------------------------------------------------------------- files
+
+def write_meanshape(dataset_dir: Path, mean: MeanShapeAccumulator) -> dict:
+    """Write ``meanshape.npy`` atomically; returns its manifest entry."""
+    data = shards.encode_npy(mean.value())
+    atomic_write_bytes(Path(dataset_dir) / MEANSHAPE, data)
+    return {"path": MEANSHAPE, "train_models": mean.count,
+            "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def meanshape_dataset(dataset_dir, backend: str = "auto", views: int = 4) -> dict:
+    """Recompute a dataset's mean shape from its train shards and write
+    ``meanshape.npy``, ``meanshape.obj`` (marching cubes at 0.5, or at half
+    the maximum where nothing reaches 0.5; the entry's ``level``) and
+    ``meanshape.png`` (``views`` rendered views of that surface).
+
+    Returns {"path", "train_models", "sha256", "obj", "png"} as stored in the manifest.
+    """
+    dataset_dir = Path(dataset_dir)
+    manifest = shards.read_manifest(dataset_dir)
+    mean = MeanShapeAccumulator(manifest["spec"]["voxels"]["resolution"])
+    for sample in shards.iter_samples(dataset_dir, "train"):
+        mean.add(sample["voxels"])
+    if not mean.count:
+        raise shards.DatasetError(f"{dataset_dir}: the train split is empty; render more models")
+    entry = write_meanshape(dataset_dir, mean)
+    pictured = meanshape_surface(mean.value(), backend=backend, views=views)
+    if pictured is not None:
+        level, obj, png = pictured
+        entry["level"] = level
+        atomic_write_bytes(dataset_dir / "meanshape.obj", obj)
+        entry["obj"] = "meanshape.obj"
+        atomic_write_bytes(dataset_dir / "meanshape.png", png)
+        entry["png"] = "meanshape.png"
+    manifest["meanshape"] = entry
+    shards.write_manifest(dataset_dir, manifest)
+    return entry

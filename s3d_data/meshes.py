@@ -1,5 +1,6 @@
-"""Load a :class:`~s3d_data.sources.MeshRef` into one trimesh and bring it
-into the object frame of CONVENTIONS (bounding box centred, longest side 1).
+"""Load a :class:`~s3d_data.sources.MeshRef` into one trimesh, turned into
+the object frame's orientation (:mod:`s3d_data.frame`, which also centres
+and scales it).
 
 Mesh files (ShapeNet and plain folders, see docs/SOURCES.md) go through:
 
@@ -35,9 +36,12 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 import trimesh
+from PIL import Image
 
 from . import procedural
 from .cameras import stable_hash
+from .frame import FRAMES, frame_rotation
+from .repair import repair
 
 
 class MeshError(ValueError):
@@ -47,49 +51,6 @@ class MeshError(ValueError):
         super().__init__(reason)
         self.reason = reason
         self.file = file
-
-
-def normalize(mesh: trimesh.Trimesh):
-    """Centre the bounding box at the origin and scale its longest side to 1.
-
-    Returns (normalised copy, scale, translation) with
-    ``x_normalised = scale * x + translation``; raises ValueError for an empty
-    or flat-to-a-point mesh.
-    """
-    if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
-        raise ValueError("mesh has no faces")
-    lo, hi = mesh.bounds
-    if not np.isfinite(lo).all() or not np.isfinite(hi).all():
-        raise ValueError("mesh has NaN or infinite vertex coordinates")
-    extent = float((hi - lo).max())
-    if extent <= 0:
-        raise ValueError("mesh has zero size (all vertices coincide)")
-    scale = 1.0 / extent
-    translation = -scale * (lo + hi) / 2.0
-    out = mesh.copy()
-    out.apply_transform(np.diag([scale, scale, scale, 1.0]))
-    out.apply_translation(translation)
-    return out, scale, translation
-
-
-# ---------------------------------------------------------------- frames
-
-# x_oriented = ROTATION @ x_file, per source kind (docs/SOURCES.md).
-FRAMES = {
-    # ShapeNetCore v2 model_normalized.obj: up +y, front -z: our frame as is.
-    "shapenet-v2": (np.eye(3), "ShapeNetCore v2: up +y, front -z (our frame); unchanged"),
-    # ShapeNetCore v1 model.obj: up +y, front +x.  A +90 degree turn about y
-    # takes +x to -z: (x, y, z) -> (z, y, -x).
-    "shapenet-v1": (np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]),
-                    "ShapeNetCore v1: up +y, front +x; turned +90 deg about y to front -z"),
-    # Plain folders: taken to be y up already (no convention to go by).
-    "folder": (np.eye(3), "folder: taken as y up; unchanged"),
-}
-
-
-def frame_rotation(source: str) -> np.ndarray:
-    """(3, 3) rotation from a source's file coordinates into our frame."""
-    return FRAMES.get(source, FRAMES["folder"])[0]
 
 
 # ---------------------------------------------------------------- colours
@@ -107,7 +68,7 @@ def model_color(seed: int, model_id: str) -> np.ndarray:
 
 def load(ref, spec):
     """The mesh of ``ref`` in the object frame's orientation (y up; not yet
-    centred or scaled: see :func:`normalize`), and a JSON-able info dict.
+    centred or scaled: see :func:`s3d_data.frame.normalize`), and a JSON-able info dict.
 
     Procedural models are generated from (seed, category, index).  The info
     dict goes into the sample's ``meta.json``; its optional ``repair`` (what
@@ -139,7 +100,40 @@ def load_file(ref, spec):
         raise MeshError(f"cannot read file ({e.strerror or e})", rel) from None
     check_bytes(data, ext, rel)
     resolver = TreeResolver(root, path.parent)
-    warnings = []
+    parts, dropped, bad_names, bad_images = _read_parts(data, ext, rel, resolver)
+    color = model_color(spec.seed, ref.model_id)
+    tex_names, tex_warnings = _texture_warnings(parts, resolver, skip=bad_names)
+    warnings = resolver.warnings(skip=tex_names) + tex_warnings + bad_images
+    mesh, visual = merge_parts(parts, color)
+    rotation = frame_rotation(ref.source)
+    if not np.allclose(rotation, np.eye(3)):
+        T = np.eye(4)
+        T[:3, :3] = rotation
+        mesh.apply_transform(T)
+    check_volume(mesh, rel)
+
+    info = {
+        "source": ref.source, "file": rel, "format": ext[1:],
+        "parts": len(parts), "visual": visual,
+        "frame": {"rotation": rotation.tolist(), "note": FRAMES[ref.source][1]
+                  + "; x_source = rotation @ x_file"},
+    }
+    if dropped:
+        info["dropped_geometry"] = dropped
+    if spec.repair.enabled:
+        mesh = _repaired(mesh, spec.repair.merge_tolerance, rel, info)
+    info["vertices"], info["faces"] = int(len(mesh.vertices)), int(len(mesh.faces))
+    binvox = find_binvox(root, rel) if ref.source.startswith("shapenet") else None
+    if binvox:
+        info["binvox"] = binvox
+    if warnings:
+        info["warnings"] = warnings
+    return mesh, info
+
+
+def _read_parts(data: bytes, ext: str, rel: str, resolver):
+    """(mesh parts, dropped point/line geometries, names and warnings of
+    unreadable images) of a file's scene; MeshError for what cannot be read."""
     log = logging.getLogger("trimesh")
     level = log.level
     log.setLevel(logging.ERROR)
@@ -167,49 +161,24 @@ def load_file(ref, spec):
         n_bad += int((~np.isfinite(p.vertices[used]).all(axis=1)).sum())
     if n_bad:
         raise MeshError(f"{n_bad} vertices have NaN or infinite coordinates", rel)
+    return parts, dropped, bad_names, bad_images
 
-    color = model_color(spec.seed, ref.model_id)
-    tex_names, tex_warnings = _texture_warnings(parts, resolver, skip=bad_names)
-    tex_warnings += bad_images
-    warnings += resolver.warnings(skip=tex_names) + tex_warnings
-    mesh, visual = merge_parts(parts, color)
-    rotation = frame_rotation(ref.source)
-    if not np.allclose(rotation, np.eye(3)):
-        T = np.eye(4)
-        T[:3, :3] = rotation
-        mesh.apply_transform(T)
+
+def _repaired(mesh, merge_tolerance: float, rel: str, info: dict):
+    """:func:`s3d_data.repair.repair` of a loaded mesh; its record and
+    seconds go into ``info``."""
+    t = time.perf_counter()
+    try:
+        mesh, record = repair(mesh, merge_tolerance)
+    except Exception as e:
+        raise MeshError(f"repair failed: {_one_line(e)}", rel) from None
+    info["repair"] = record
+    # Seconds the repair took; the pipeline pops it into its stage timings.
+    info["repair_seconds"] = time.perf_counter() - t
+    if not len(mesh.faces):
+        raise MeshError("no faces left after repair (all degenerate or duplicate)", rel)
     check_volume(mesh, rel)
-
-    info = {
-        "source": ref.source, "file": rel, "format": ext[1:],
-        "parts": len(parts), "visual": visual,
-        "frame": {"rotation": rotation.tolist(), "note": FRAMES[ref.source][1]
-                  + "; x_source = rotation @ x_file"},
-    }
-    if dropped:
-        info["dropped_geometry"] = dropped
-    if spec.repair.enabled:
-        from .repair import repair
-        t = time.perf_counter()
-        try:
-            mesh, record = repair(mesh, spec.repair.merge_tolerance)
-        except MeshError:
-            raise
-        except Exception as e:
-            raise MeshError(f"repair failed: {_one_line(e)}", rel) from None
-        info["repair"] = record
-        # Seconds the repair took; the pipeline pops it into its stage timings.
-        info["repair_seconds"] = time.perf_counter() - t
-        if not len(mesh.faces):
-            raise MeshError("no faces left after repair (all degenerate or duplicate)", rel)
-        check_volume(mesh, rel)
-    info["vertices"], info["faces"] = int(len(mesh.vertices)), int(len(mesh.faces))
-    binvox = find_binvox(root, rel) if ref.source.startswith("shapenet") else None
-    if binvox:
-        info["binvox"] = binvox
-    if warnings:
-        info["warnings"] = warnings
-    return mesh, info
+    return mesh
 
 
 # ---------------------------------------------------------------- containment
@@ -677,7 +646,6 @@ def _usable_texture(part):
     if all(e[0] == e[1] for e in img.getextrema()):
         return None
     if max(img.size) > MAX_TEXTURE:
-        from PIL import Image
         f = MAX_TEXTURE / max(img.size)
         img = img.resize((max(1, round(img.size[0] * f)), max(1, round(img.size[1] * f))),
                          Image.LANCZOS)

@@ -6,7 +6,6 @@ the results into shards, mean shape and manifest."""
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -14,6 +13,7 @@ import numpy as np
 
 from . import agreement as agree
 from . import binvox, cameras, meshes, shards, sources
+from .frame import normalize
 from .render import Renderer, downsample
 from .specs import RenderSpec
 from .voxelize import voxelize
@@ -42,20 +42,26 @@ def view_cameras(spec: RenderSpec, model_id: str):
 
 
 @dataclass
-class ModelResult:
-    """What a worker returns for one model."""
+class Sample:
+    """One model (or photograph) made into a shard sample, or rejected."""
 
     model_id: str
     split: str
     files: dict | None = None
-    """Shard members {name: bytes}; None if the model was rejected."""
+    """Shard members {name: bytes}; None if it was rejected."""
+    error: str | None = None
+    """One-line reason it was rejected."""
+    file: str | None = None
+    """Source file of a rejected sample, as the source names it."""
+
+
+@dataclass
+class ModelResult(Sample):
+    """What a render worker returns for one model."""
+
     iou: list = field(default_factory=list)
     coverage: list = field(default_factory=list)
     flagged: bool = False
-    error: str | None = None
-    """One-line reason the model was rejected."""
-    file: str | None = None
-    """Source file of a rejected model, as the source names it."""
     repair: dict | None = None
     """What mesh repair changed (from the loader), for the manifest."""
     warnings: list = field(default_factory=list)
@@ -78,7 +84,7 @@ def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) ->
     try:
         mesh, info = meshes.load(ref, spec)
         res.repair, res.warnings = info.get("repair"), list(info.get("warnings", []))
-        mesh, scale, translation = meshes.normalize(mesh)
+        mesh, scale, translation = normalize(mesh)
         # The loader times its repair step; load is the rest.
         times["repair"] = float(info.pop("repair_seconds", 0.0))
         times["load"] = time.perf_counter() - t - times["repair"]
@@ -134,35 +140,6 @@ def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) ->
     res.files = shards.encode_sample(ref.model_id, vox, views, meta)
     times["encode"] = time.perf_counter() - t
     return res
-
-
-def cpu_model() -> str:
-    """The CPU's model name (/proc/cpuinfo), else what platform knows, for
-    the machine line of reports and benchmarks."""
-    import platform
-    from pathlib import Path
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def package_versions():
-    """Versions of the packages that shape the data, for the manifest."""
-    from importlib import metadata
-    names = ["s3d", "numpy", "scipy", "trimesh", "pyrender", "PyOpenGL", "OpenEXR",
-             "pillow", "scikit-image"]
-    out = {"python": sys.version.split()[0]}
-    for n in names:
-        try:
-            out[n] = metadata.version(n)
-        except metadata.PackageNotFoundError:
-            out[n] = None
-    return out
-
 
 
 def resolve_spec(spec: RenderSpec, limit=None, seed=None, source=None) -> RenderSpec:

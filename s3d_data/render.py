@@ -14,6 +14,7 @@ import sys
 import textwrap
 
 import numpy as np
+import trimesh
 
 from .cameras import opengl_pose, scale_intrinsics
 
@@ -101,6 +102,8 @@ def choose_backend(requested: str = "auto") -> str:
 
 def _pyrender():
     try:
+        # Here, not at the top: PyOpenGL binds its platform when first imported,
+        # so only after choose_backend has set it; and s3d_model loads no GL.
         import pyrender
         import pyrender.renderer
         from OpenGL import GL
@@ -145,6 +148,7 @@ def _egl_destroy_only(platform):
     """A replacement of pyrender's EGLPlatform.delete_context that frees the
     context but leaves the shared display initialised."""
     def delete_context():
+        # EGL only exists on an EGL process: imported when one closes its context.
         from OpenGL.EGL import (EGL_NO_CONTEXT, EGL_NO_SURFACE, eglDestroyContext,
                                 eglMakeCurrent)
         if platform._egl_context is not None:
@@ -174,7 +178,7 @@ class Renderer:
             raise RenderError(f"could not start a {self.backend} GL context: {e}. "
                               f"Check {GL_PACKAGES} and run `s3d-data doctor`.") from None
         _LIVE[self.backend] += 1
-        from OpenGL import GL
+        from OpenGL import GL  # bound by _pyrender above, after the backend was chosen
         self.gl_renderer = GL.glGetString(GL.GL_RENDERER).decode()
 
     def close(self):
@@ -221,6 +225,21 @@ class Renderer:
             colors[i] = color[..., :3]
             depths[i] = depth
         return colors, depths
+
+    def surface_views(self, vertices, faces, color, K, Rs, ts, *, smooth=False, zfar=10.0):
+        """Views of a surface in one colour, at the stored size: rgb
+        (V, image_size, image_size, 3) uint8 on white.
+
+        vertices (N, 3), faces (F, 3): a mesh in the object frame; color:
+        RGB in 0..255; K (3, 3), Rs (V, 3, 3), ts (V, 3) as :meth:`render`;
+        smooth: interpolated normals (else flat faces).
+        """
+        rgba = np.append(np.round(np.asarray(color, np.float64)), 255).astype(np.uint8)
+        mesh = trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False,
+                               vertex_colors=np.tile(rgba, (len(vertices), 1)))
+        color_hi, depth_hi = self.render(mesh, np.asarray(K, np.float64), Rs, ts, zfar=zfar,
+                                         smooth=smooth)
+        return downsample(color_hi, depth_hi, self.supersample)[0]
 
 
 def _block_sum(a, factor, dtype):

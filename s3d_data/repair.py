@@ -83,6 +83,8 @@ def _with_faces(mesh, faces):
 # ---------------------------------------------------------------- pymeshlab path
 
 def _clean_pymeshlab(mesh, tol, record):
+    # Here, not at the top: pymeshlab takes a second to load, and procedural
+    # datasets (never repaired) do not need it.
     import pymeshlab as ml
     kind = getattr(mesh.visual, "kind", None)
     kw = {}
@@ -209,24 +211,62 @@ def orient_faces(vertices, faces):
     """
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
-    nf = len(faces)
-    # Topology by position.
+    edges = _edge_groups(vertices, faces)
+    labels, n_parts, flip, bad_parts = _coherent_flips(edges, len(faces))
+    out = faces.copy()
+    out[flip] = out[flip][:, [0, 2, 1]]
+    # Closed parts (every edge shared by exactly two of its faces) face
+    # outward: positive signed volume.  Open parts keep their majority
+    # winding: their "outside" is unknown (a mug's separate inner wall faces
+    # inwards, correctly).
+    closed, inverted = _inverted_parts(vertices, out, edges, labels, n_parts, bad_parts)
+    inv_faces = inverted[labels]
+    out[inv_faces] = out[inv_faces][:, [0, 2, 1]]
+    changed = flip ^ inv_faces
+    sizes = edges["sizes"]
+    boundary = int((sizes == 1).sum())
+    non_manifold = int((sizes > 2).sum())
+    return out, {
+        "flipped_faces": int(changed.sum()),
+        "inverted_parts": int(inverted.sum()),
+        "parts": int(n_parts),
+        "closed_parts": int(closed.sum()),
+        "non_orientable_parts": int(len(bad_parts)),
+        "boundary_edges": boundary,
+        "non_manifold_edges": non_manifold,
+        "watertight": bool(boundary == 0 and non_manifold == 0),
+    }
+
+
+def _edge_groups(vertices, faces):
+    """The faces' directed edges grouped by undirected edge, vertices
+    compared by position: dict of ``face_of`` (3F,) the face of each edge,
+    ``forward`` (3F,) whether it runs from the lower vertex, ``order`` the
+    edges sorted by (edge, face), ``start`` (3F,) the first of each group in
+    that order, ``group`` (3F,) its group and ``sizes`` the faces per group."""
     _, topo = np.unique(vertices, axis=0, return_inverse=True)
     tf = topo.ravel()[faces]
     a = tf.reshape(-1)
     b = tf[:, [1, 2, 0]].reshape(-1)
-    face_of = np.repeat(np.arange(nf), 3)
+    face_of = np.repeat(np.arange(len(faces)), 3)
     lo, hi = np.minimum(a, b), np.maximum(a, b)
-    forward = a < b
     order = np.lexsort((face_of, hi, lo))
     lo_s, hi_s = lo[order], hi[order]
     start = np.ones(len(order), bool)
     start[1:] = (lo_s[1:] != lo_s[:-1]) | (hi_s[1:] != hi_s[:-1])
     group = np.cumsum(start) - 1
-    sizes = np.bincount(group)
-    pair = sizes[group] == 2
+    return {"face_of": face_of, "forward": a < b, "order": order, "start": start,
+            "group": group, "sizes": np.bincount(group)}
+
+
+def _coherent_flips(edges, nf):
+    """(part label per face, number of parts, faces to flip so that every
+    part's faces agree with the majority winding of that part, labels of
+    the non-orientable parts, which are left as they are)."""
+    face_of, forward, order = edges["face_of"], edges["forward"], edges["order"]
+    pair = edges["sizes"][edges["group"]] == 2
     # Indices (into order) of the first and second edge of each manifold pair.
-    first = np.flatnonzero(pair & start)
+    first = np.flatnonzero(pair & edges["start"])
     second = first + 1
     f1, f2 = face_of[order[first]], face_of[order[second]]
     # Same direction on both faces: one of them must flip.
@@ -253,37 +293,24 @@ def orient_faces(vertices, faces):
     flipped = np.bincount(labels, weights=flip, minlength=n_parts)
     swap = flipped * 2 > part_size
     flip ^= swap[labels]
-    out = faces.copy()
-    out[flip] = out[flip][:, [0, 2, 1]]
-    # Closed parts (every edge shared by exactly two of its faces) face
-    # outward: positive signed volume.  Open parts keep their majority
-    # winding: their "outside" is unknown (a mug's separate inner wall faces
-    # inwards, correctly).
-    open_edge = np.flatnonzero(sizes != 2)
-    touching = face_of[order[np.isin(group, open_edge)]]
+    return labels, n_parts, flip, bad_parts
+
+
+def _inverted_parts(vertices, faces, edges, labels, n_parts, bad_parts):
+    """(closed (n_parts,) bool, inverted (n_parts,) bool): the parts without
+    boundary or non-manifold edges, and those of them whose signed volume
+    is negative."""
+    open_edge = np.flatnonzero(edges["sizes"] != 2)
+    touching = edges["face_of"][edges["order"][np.isin(edges["group"], open_edge)]]
     closed = np.ones(n_parts, bool)
     closed[np.unique(labels[touching])] = False
     closed[bad_parts] = False
-    tri = vertices[out]
+    tri = vertices[faces]
+    part_size = np.bincount(labels, minlength=n_parts)
     cent = np.zeros((n_parts, 3))
     np.add.at(cent, labels, tri.mean(axis=1))
     cent /= part_size[:, None]
     rel = tri - cent[labels][:, None, :]
     vol = np.einsum("ij,ij->i", rel[:, 0], np.cross(rel[:, 1], rel[:, 2])) / 6.0
     part_vol = np.bincount(labels, weights=vol, minlength=n_parts)
-    inverted = closed & (part_vol < 0)
-    inv_faces = inverted[labels]
-    out[inv_faces] = out[inv_faces][:, [0, 2, 1]]
-    changed = flip ^ inv_faces
-    boundary = int((sizes == 1).sum())
-    non_manifold = int((sizes > 2).sum())
-    return out, {
-        "flipped_faces": int(changed.sum()),
-        "inverted_parts": int(inverted.sum()),
-        "parts": int(n_parts),
-        "closed_parts": int(closed.sum()),
-        "non_orientable_parts": int(len(bad_parts)),
-        "boundary_edges": boundary,
-        "non_manifold_edges": non_manifold,
-        "watertight": bool(boundary == 0 and non_manifold == 0),
-    }
+    return closed, closed & (part_vol < 0)

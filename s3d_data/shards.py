@@ -1,24 +1,33 @@
-"""Dataset files: WebDataset-style tar shards, the manifest, and the reader.
+"""The dataset format: WebDataset-style tar shards, the manifest, and the
+reader.
 
 Layout and fields are fixed by CONVENTIONS.md.  Writers validate what they
 are given (dtype, shape, range) and raise ``ValueError`` naming the field and
-the value; shards and the manifest are written under a temporary name, synced
-and renamed, so a dataset directory never holds a half-written file under its
-final name.  Encoding is deterministic: the same arrays give the same bytes.
+the value; shards and the manifest are written atomically
+(:func:`s3d_data.files.atomic_write_bytes`), so a dataset directory never
+holds a half-written file under its final name.  Encoding is deterministic:
+the same arrays give the same bytes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
-import os
 import tarfile
 from pathlib import Path
 
 import numpy as np
+import OpenEXR
+from PIL import Image
 
+from .files import atomic_write_bytes, png_bytes
+
+FORMAT = "s3d-dataset/1"
+"""The manifest's ``format``."""
 MANIFEST = "manifest.json"
 SHARD_DIR = "shards"
+SPLITS = ("train", "val", "test")
 
 
 class DatasetError(ValueError):
@@ -44,21 +53,16 @@ def _check(name, arr, dtype, shape=None, lo=None, hi=None):
 
 
 def encode_png(image):
-    """PNG bytes of an (H, W) or (H, W, 3) uint8 array."""
-    from PIL import Image
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG", compress_level=6)
-    return buf.getvalue()
+    """PNG bytes of an (H, W) or (H, W, 3) uint8 array (as every PNG we write)."""
+    return png_bytes(image)
 
 
 def decode_png(data):
-    from PIL import Image
     return np.asarray(Image.open(io.BytesIO(data)))
 
 
 def encode_exr(depth):
     """Single-channel (``Z``) float32 ZIP-compressed EXR bytes of (H, W) depth."""
-    import OpenEXR
     buf = io.BytesIO()
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     OpenEXR.File(header, {"Z": np.ascontiguousarray(depth, dtype=np.float32)}).write(buf)
@@ -66,7 +70,6 @@ def encode_exr(depth):
 
 
 def decode_exr(data):
-    import OpenEXR
     channels = OpenEXR.File(io.BytesIO(data)).channels()
     name = "Z" if "Z" in channels else next(iter(channels))
     return np.asarray(channels[name].pixels, dtype=np.float32)
@@ -137,40 +140,6 @@ def encode_sample(model_id, voxels, views, meta):
 
 # ---------------------------------------------------------------- writing
 
-def _fsync_dir(path):
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path, data):
-    """Write ``data`` to ``path`` through a synced temporary file and a rename
-    (parent folders are created; a failed write leaves no temporary file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    _fsync_dir(path.parent)
-
-
-def atomic_write_text(path, text: str):
-    """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
-    atomic_write_bytes(path, text.encode())
-
-
 def write_shard(path, samples):
     """Write a tar shard atomically and return its sha256 (hex).
 
@@ -178,7 +147,6 @@ def write_shard(path, samples):
     written in order with fixed metadata (mtime 0, mode 0644, owner 0) so the
     same samples always give the same bytes.
     """
-    import hashlib
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tar:
         for files in samples:
@@ -193,16 +161,6 @@ def write_shard(path, samples):
     blob = buf.getvalue()
     atomic_write_bytes(path, blob)
     return hashlib.sha256(blob).hexdigest()
-
-
-def file_sha256(path) -> str:
-    """sha256 (hex) of a file's bytes, read in blocks."""
-    import hashlib
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def write_manifest(dataset_dir, manifest):

@@ -24,6 +24,7 @@ import os
 import re
 from dataclasses import dataclass
 from functools import lru_cache
+from importlib import resources
 from pathlib import Path, PurePosixPath
 
 from . import procedural
@@ -67,7 +68,6 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
 
 @lru_cache(maxsize=1)
 def _taxonomy():
-    from importlib import resources
     text = resources.files(__package__).joinpath("taxonomy.json").read_text()
     rows = json.loads(text)["synsets"]
     by_name, names = {}, {}

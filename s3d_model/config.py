@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from s3d_data.specs import check_scalar, plain
+from s3d_data.settings import check_scalar, plain
 
 try:
     import tomllib
@@ -264,7 +264,7 @@ def preset(name: str) -> TrainConfig:
 # --------------------------------------------------------------------------- validation
 
 def _check_scalar(key: str, value: Any, default: Any, meta: dict):
-    return check_scalar(key, value, default, meta, ConfigError, "value")
+    return check_scalar(key, value, default, meta, ConfigError)
 
 
 def _check_value(where: str, fld: dataclasses.Field, value: Any):

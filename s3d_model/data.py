@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from s3d_data.shards import file_sha256
+from s3d_data.files import file_sha256
 
 
 class DataError(ValueError):

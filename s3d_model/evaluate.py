@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from s3d_data.shards import atomic_write_bytes, atomic_write_text
+from s3d_data.files import atomic_write_bytes, atomic_write_text
 
 from . import evalmetrics as E
 

@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from s3d_data.shards import atomic_write_bytes, atomic_write_text
+from s3d_data.files import atomic_write_bytes, atomic_write_text
 
 from .config import TrainConfig, config_from_dict, load_config
 
@@ -128,7 +128,7 @@ def _status(run_dir: Path):
 
 def machine() -> str:
     """One line naming this machine: CPU model and cores, or the CUDA device."""
-    from s3d_data.pipeline import cpu_model
+    from s3d_data.files import cpu_model
     cpu = cpu_model()
     text = f"{cpu}, {os.cpu_count()} cores"
     try:
@@ -159,7 +159,8 @@ def reproduce(out, categories=("mug", "chair", "airplane"), *, config="cpu",
     without evaluation.
     """
     import numpy as np
-    from s3d_data.dataset import meanshape_surface, render_dataset
+    from s3d_data.dataset import render_dataset
+    from s3d_data.meanshape import meanshape_surface
     from s3d_data.pipeline import resolve_spec
     from s3d_data.shards import DatasetError
     from s3d_data.specs import load_spec

@@ -77,7 +77,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from s3d_data.shards import atomic_write_text
+from s3d_data.files import atomic_write_text
 
 from . import metrics as M
 from .config import TrainConfig, config_from_dict, load_config, to_toml

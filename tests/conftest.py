@@ -38,7 +38,7 @@ def renderer(gl_backend):
 def mug():
     """Procedural mug proc-mug-000001 (seed 0) in the object frame."""
     from s3d_data import procedural
-    from s3d_data.meshes import normalize
+    from s3d_data.frame import normalize
     mesh, _ = procedural.generate("mug", 0, 1)
     return normalize(mesh)[0]
 

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from s3d_data import procedural as P
-from s3d_data.meshes import normalize
+from s3d_data.frame import normalize
 from s3d_data.procedural import airplane, car, chair, mug, table
 from s3d_data.voxelize import voxelize
 

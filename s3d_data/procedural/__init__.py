@@ -10,10 +10,13 @@ closed parts (``geometry``) with per-part face colours.
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 
 from ..cameras import stable_hash
+from ..files import atomic_write_bytes
+from ..frame import normalize as prepare
 from . import airplane, car, chair, mug, table
 
 GENERATORS = {
@@ -76,11 +79,6 @@ def export(category: str, count: int, out_dir, seed: int = 0, fmt: str = "obj", 
     mesh paths (pathlib.Path), in index order; for ``obj`` each has a
     ``.mtl`` beside it.
     """
-    from pathlib import Path
-
-    from ..meshes import normalize as prepare
-    from ..shards import atomic_write_bytes
-
     if category not in GENERATORS:
         raise ValueError(f"unknown procedural category {category!r}; "
                          f"available: {', '.join(categories())}")

@@ -116,6 +116,14 @@ def _nacelle(center, radius, length, color, sides=16):
     return loft(rings, color)
 
 
+# Ranges of the trapezoid planforms, drawn in this order: sweep (deg), root
+# chord (x L), tip chord (x root chord), span (x L), root leading edge (x L).
+_PLANFORMS = {
+    "straight": ((0.0, 8.0), (0.11, 0.2), (0.45, 1.0), (0.8, 1.4), (0.02, 0.15)),
+    "swept": ((22.0, 40.0), (0.15, 0.26), (0.2, 0.45), (0.7, 1.25), (0.05, 0.2)),
+}
+
+
 def generate(rng: np.random.Generator):
     """One airplane from ``rng``: (mesh, params).
 
@@ -135,18 +143,13 @@ def generate(rng: np.random.Generator):
     upsweep = rng.uniform(0.2, 0.8)
     tail_r = r * rng.uniform(0.2, 0.45)
 
-    if wing_style == "straight":
-        sweep = np.radians(rng.uniform(0.0, 8.0))
-        root_chord = L * rng.uniform(0.11, 0.2)
-        tip_chord = root_chord * rng.uniform(0.45, 1.0)
-        span = L * rng.uniform(0.8, 1.4)
-        root_le = L * rng.uniform(0.02, 0.15)
-    elif wing_style == "swept":
-        sweep = np.radians(rng.uniform(22.0, 40.0))
-        root_chord = L * rng.uniform(0.15, 0.26)
-        tip_chord = root_chord * rng.uniform(0.2, 0.45)
-        span = L * rng.uniform(0.7, 1.25)
-        root_le = L * rng.uniform(0.05, 0.2)
+    if wing_style in _PLANFORMS:
+        sweep_deg, root, tip, span_l, le = _PLANFORMS[wing_style]
+        sweep = np.radians(rng.uniform(*sweep_deg))
+        root_chord = L * rng.uniform(*root)
+        tip_chord = root_chord * rng.uniform(*tip)
+        span = L * rng.uniform(*span_l)
+        root_le = L * rng.uniform(*le)
     else:
         sweep = np.radians(rng.uniform(40.0, 60.0))
         root_chord = L * rng.uniform(0.42, 0.62)

@@ -14,7 +14,7 @@ VIEWS = [(30.0, 20.0), (200.0, 35.0)]
 
 def render(backend):
     from s3d_data import cameras, procedural
-    from s3d_data.meshes import normalize
+    from s3d_data.frame import normalize
     from s3d_data.render import Renderer, downsample
     mesh = normalize(procedural.generate("mug", 0, 1)[0])[0]
     K = cameras.intrinsics(64, 52.0)

@@ -36,7 +36,7 @@ def test_plan_and_parts_cover_every_model_once():
     spec = load_spec(Path(__file__).resolve().parents[2] / "render_specs" / "mug.toml")
     from s3d_data.sources import list_models
     slots = plan_slots(spec, list_models(spec)[:50])
-    ids = [r.model_id for sl in slots for r in sl.refs]
+    ids = [r.model_id for sl in slots for r in sl.items]
     assert sorted(ids) == sorted(set(ids)) and len(ids) == 50
     parts = [part_of(slots, (i, 3)) for i in (1, 2, 3)]
     assert sorted(sl.name for p in parts for sl in p) == sorted(sl.name for sl in slots)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from s3d_data import meshes, shards, sources
+from s3d_data.frame import normalize
 from s3d_data.specs import RenderSpec, SourceSpec
 from s3d_data.voxelize import cell_centers, voxelize, winding_numbers
 
@@ -40,7 +41,7 @@ def loaded():
         out[cat] = {}
         for ref in sources.list_models(spec):
             mesh, info = meshes.load(ref, spec)
-            out[cat][ref.model_id] = (meshes.normalize(mesh)[0], info)
+            out[cat][ref.model_id] = (normalize(mesh)[0], info)
     return out
 
 

@@ -6,7 +6,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from s3d_data.meshes import normalize
+from s3d_data.frame import normalize
 from s3d_data.repair import orient_faces, repair
 from s3d_data.voxelize import voxelize, winding_numbers
 

@@ -15,6 +15,7 @@ import trimesh
 from PIL import Image
 
 from s3d_data import binvox, meshes, shards, sources
+from s3d_data.frame import normalize
 from s3d_data.meshes import MeshError
 from s3d_data.specs import RenderSpec, RepairSpec, SourceSpec
 from s3d_data.voxelize import voxelize
@@ -170,7 +171,7 @@ def mixed_folder(root: Path):
 
 def load_ok(ref, spec):
     mesh, info = meshes.load(ref, spec)
-    return meshes.normalize(mesh)[0], info
+    return normalize(mesh)[0], info
 
 
 # ---------------------------------------------------------------- taxonomy
@@ -512,7 +513,7 @@ def test_binvox_round_trip_and_agreement(tmp_path):
 
     mesh, info = meshes.load(ref, spec)
     assert info["binvox"] == ref.path.replace("model.obj", "model.solid.binvox")
-    norm, scale, translation = meshes.normalize(mesh)
+    norm, scale, translation = normalize(mesh)
     ours = voxelize(norm.vertices, norm.faces, 32, 1)
     result = binvox.agreement_for(spec, info, scale, translation, ours)
     assert result["iou"] > 0.8, result

@@ -1,0 +1,49 @@
+"""The object frame of CONVENTIONS.md: every source's meshes turned into it
+(y up, front -z) and normalised (bounding box centred at the origin, longest
+side 1, so the mesh lies in [-0.5, 0.5]^3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+
+def normalize(mesh: trimesh.Trimesh):
+    """Centre the bounding box at the origin and scale its longest side to 1.
+
+    Returns (normalised copy, scale, translation) with
+    ``x_normalised = scale * x + translation``; raises ValueError for an empty
+    or flat-to-a-point mesh.
+    """
+    if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
+        raise ValueError("mesh has no faces")
+    lo, hi = mesh.bounds
+    if not np.isfinite(lo).all() or not np.isfinite(hi).all():
+        raise ValueError("mesh has NaN or infinite vertex coordinates")
+    extent = float((hi - lo).max())
+    if extent <= 0:
+        raise ValueError("mesh has zero size (all vertices coincide)")
+    scale = 1.0 / extent
+    translation = -scale * (lo + hi) / 2.0
+    out = mesh.copy()
+    out.apply_transform(np.diag([scale, scale, scale, 1.0]))
+    out.apply_translation(translation)
+    return out, scale, translation
+
+
+# x_oriented = ROTATION @ x_file, per source kind (docs/SOURCES.md).
+FRAMES = {
+    # ShapeNetCore v2 model_normalized.obj: up +y, front -z: our frame as is.
+    "shapenet-v2": (np.eye(3), "ShapeNetCore v2: up +y, front -z (our frame); unchanged"),
+    # ShapeNetCore v1 model.obj: up +y, front +x.  A +90 degree turn about y
+    # takes +x to -z: (x, y, z) -> (z, y, -x).
+    "shapenet-v1": (np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]),
+                    "ShapeNetCore v1: up +y, front +x; turned +90 deg about y to front -z"),
+    # Plain folders: taken to be y up already (no convention to go by).
+    "folder": (np.eye(3), "folder: taken as y up; unchanged"),
+}
+
+
+def frame_rotation(source: str) -> np.ndarray:
+    """(3, 3) rotation from a source's file coordinates into our frame."""
+    return FRAMES.get(source, FRAMES["folder"])[0]
