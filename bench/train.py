@@ -15,7 +15,7 @@ stage 2, where every part trains, which is the dearer stage):
   Python loop that computes each sample's trilinear interpolation by hand
   (8 corner gathers, weights, sum; no ``grid_sample``).  The two agree to
   1e-5 (checked, printed).
-- ``train step``: one optimiser step of ``s3d_model.trainer.silhouette_loss``
+- ``train step``: one optimiser step of ``s3d_model.losses.silhouette_loss``
   (encoder, pose head, decoder, hypothesis scoring, projection, Adam),
   against the same step done as a per-image loop (batch of 1 per forward
   and backward, gradients accumulated, one Adam step): the naive way.
@@ -309,7 +309,7 @@ def bench_projection(cfg, device, repeats):
 
 
 def bench_step(cfg, device, repeats):
-    from s3d_model.trainer import silhouette_loss
+    from s3d_model.losses import silhouette_loss
 
     torch.manual_seed(0)
     model = build_model(cfg.model, meanshape(), (0.0, 40.0), 64).to(device)

@@ -27,74 +27,12 @@ EXIT_USAGE = 2
 EXIT_COLLAPSE = 3
 EXIT_INTERRUPTED = 130
 
+# The commands import the library inside their bodies, after _need_torch: a
+# missing PyTorch then gets a message, not a traceback (``--help`` needs none).
 
-def _fail(msg, code=EXIT_USAGE):
-    click.echo(f"s3d-train: error: {msg}", err=True)
-    sys.exit(code)
-
-
-def _import_train():
-    try:
-        import torch  # noqa: F401
-    except ImportError as e:
-        _fail(f"PyTorch cannot be imported ({e}). Install it, e.g. "
-              "`pip install torch==2.13.0` (CPU) or `make install`.", 1)
-    from . import trainer as train_mod
-    return train_mod
-
-
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.argument("data_dir", type=click.Path(path_type=Path))
-@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
-              help="Run directory (config.toml, metrics.jsonl, checkpoint.pt, val/).")
-@click.option("--config", "config", default=None,
-              help="Preset (smoke, cpu, paper) or a TOML file.  [default: cpu]")
-@click.option("--steps", type=click.IntRange(min=1), default=None,
-              help="Total steps (overrides the config; pose_steps shrinks in proportion if "
-                   "needed; with --resume it may extend the run).")
-@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-              show_default=True)
-@click.option("--seed", type=click.IntRange(min=0), default=None, help="Override the config's seed.")
-@click.option("--init", "init", type=click.Path(path_type=Path), default=None,
-              help="Start from this checkpoint (file or run directory): fine-tuning, e.g. on "
-                   "an image-only dataset of photographs with masks.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-@click.option("--stop-after", type=click.IntRange(min=1), default=None, hidden=True,
-              help="Stop after this step as if interrupted (for tests of --resume).")
-@click.version_option(package_name="s3d")
-def train_main(data_dir, out, config, steps, resume, device, seed, init, quiet, stop_after):
-    """Train shape and viewpoint from single images on DATA_DIR (a dataset
-    directory of `s3d-data render`, e.g. data/mug)."""
-    train_mod = _import_train()
-    from .config import ConfigError
-    from .data import DataError
-
-    try:
-        summary = train_mod.train(data_dir, out, config, steps=steps, resume=resume,
-                                  device=device, seed=seed, init=init, progress=not quiet,
-                                  stop_after=stop_after)
-    except (ConfigError, DataError, train_mod.TrainError) as e:
-        _fail(str(e))
-    except OSError as e:
-        _fail(f"{e.filename or ''}: {e.strerror or e}".lstrip(": "), 1)
-    except KeyboardInterrupt:
-        _fail("interrupted", EXIT_INTERRUPTED)
-    if os.environ.get("RANK", "0") != "0":  # torchrun: rank 0 reports
-        sys.exit(EXIT_COLLAPSE if summary["status"] == "collapsed" else 0)
-    val = summary.get("val") or {}
-    shown = {k: round(v, 4) for k, v in val.items() if isinstance(v, float)}
-    click.echo(f"s3d-train: {summary['status']} at step {summary['step']}/{summary['steps']} "
-               f"({summary['steps_per_s']:.2f} steps/s); last val: {json.dumps(shown)}", err=True)
-    if summary["warnings"]:
-        click.echo(f"s3d-train: {len(summary['warnings'])} collapse warning(s), see "
-                   f"{Path(out) / 'metrics.jsonl'}; last: {summary['warnings'][-1]}", err=True)
-    if summary["status"] == "collapsed":
-        sys.exit(EXIT_COLLAPSE)
-    if summary["status"] == "interrupted":
-        click.echo(f"s3d-train: interrupted; continue with `s3d-train {data_dir} --out {out} "
-                   "--resume`", err=True)
-        sys.exit(EXIT_INTERRUPTED)
+_device = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+                       show_default=True)
+_quiet_only_errors = click.option("--quiet", is_flag=True, help="Only errors.")
 
 
 def _fail_as(prog, msg, code=EXIT_USAGE):
@@ -104,7 +42,7 @@ def _fail_as(prog, msg, code=EXIT_USAGE):
 
 def _need_torch(prog):
     try:
-        import torch  # noqa: F401
+        import torch  # noqa: F401  (the check itself: see above)
     except ImportError as e:
         _fail_as(prog, f"PyTorch cannot be imported ({e}). Install it, e.g. "
                  "`pip install torch==2.13.0` (CPU) or `make install`.", 1)
@@ -130,29 +68,75 @@ def _clean_errors(prog, known, interrupted="interrupted"):
     return deco
 
 
+def _train_errors():
+    # after _need_torch (see above)
+    from .config import ConfigError
+    from .data import DataError
+    from .run import RunError
+    return (ConfigError, DataError, RunError)
+
+
 def _eval_errors():
-    from .evaluate import EvalError
+    from .evaluate import EvalError  # after _need_torch (see above)
     return (EvalError,)
 
 
 def _predict_errors():
-    from .predict import PredictError
+    from .predict import PredictError  # after _need_torch (see above)
     return (PredictError,)
 
 
 def _reproduce_errors():
-    from s3d_data.render import RenderError
-    from s3d_data.shards import DatasetError
-    from s3d_data.sources import SourceError
-    from s3d_data.specs import SpecError
+    # after _need_torch (see above)
+    from s3d_data import DatasetError, RenderError, SourceError, SpecError
 
-    from .config import ConfigError
-    from .data import DataError
     from .evaluate import EvalError
     from .reproduce import ReproduceError
-    from .trainer import TrainError
-    return (ReproduceError, ConfigError, DataError, TrainError, EvalError, SpecError,
-            DatasetError, RenderError, SourceError)
+    return (ReproduceError, EvalError, DatasetError, RenderError, SourceError, SpecError,
+            *_train_errors())
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("data_dir", type=click.Path(path_type=Path))
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="Run directory (config.toml, metrics.jsonl, checkpoint.pt, val/).")
+@click.option("--config", "config", default=None,
+              help="Preset (smoke, cpu, paper) or a TOML file.  [default: cpu]")
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Total steps (overrides the config; pose_steps shrinks in proportion if "
+                   "needed; with --resume it may extend the run).")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
+@_device
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Override the config's seed.")
+@click.option("--init", "init", type=click.Path(path_type=Path), default=None,
+              help="Start from this checkpoint (file or run directory): fine-tuning, e.g. on "
+                   "an image-only dataset of photographs with masks.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--stop-after", type=click.IntRange(min=1), default=None, hidden=True,
+              help="Stop after this step as if interrupted (for tests of --resume).")
+@click.version_option(package_name="s3d")
+@_clean_errors("s3d-train", _train_errors)
+def train_main(data_dir, out, config, steps, resume, device, seed, init, quiet, stop_after):
+    """Train shape and viewpoint from single images on DATA_DIR (a dataset
+    directory of `s3d-data render`, e.g. data/mug)."""
+    from .trainer import train  # after _need_torch (see above)
+    summary = train(data_dir, out, config, steps=steps, resume=resume, device=device, seed=seed,
+                    init=init, progress=not quiet, stop_after=stop_after)
+    if os.environ.get("RANK", "0") != "0":  # torchrun: rank 0 reports
+        sys.exit(EXIT_COLLAPSE if summary["status"] == "collapsed" else 0)
+    val = summary.get("val") or {}
+    shown = {k: round(v, 4) for k, v in val.items() if isinstance(v, float)}
+    click.echo(f"s3d-train: {summary['status']} at step {summary['step']}/{summary['steps']} "
+               f"({summary['steps_per_s']:.2f} steps/s); last val: {json.dumps(shown)}", err=True)
+    if summary["warnings"]:
+        click.echo(f"s3d-train: {len(summary['warnings'])} collapse warning(s), see "
+                   f"{Path(out) / 'metrics.jsonl'}; last: {summary['warnings'][-1]}", err=True)
+    if summary["status"] == "collapsed":
+        sys.exit(EXIT_COLLAPSE)
+    if summary["status"] == "interrupted":
+        click.echo(f"s3d-train: interrupted; continue with `s3d-train {data_dir} --out {out} "
+                   "--resume`", err=True)
+        sys.exit(EXIT_INTERRUPTED)
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -175,10 +159,9 @@ def _reproduce_errors():
               default=None, help="Fix the voxel threshold instead of choosing it on val.")
 @click.option("--points", "n_points", type=click.IntRange(16, 100_000), default=8192,
               show_default=True, help="Points per surface for the Hausdorff distance.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-              show_default=True)
+@_device
 @click.option("--no-pictures", is_flag=True, help="Skip the PNG pictures.")
-@click.option("--quiet", is_flag=True, help="Only errors.")
+@_quiet_only_errors
 @click.version_option(package_name="s3d")
 @_clean_errors("s3d-eval", _eval_errors)
 def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, threshold, n_points,
@@ -187,7 +170,7 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
     voxel IoU at a threshold chosen on val, the mean-shape baseline, pose
     Med-Err and Acc pi/6, mean symmetric Hausdorff.  Writes report.json,
     report.md, predictions*.npz and pictures to REPORT_DIR."""
-    from .evaluate import evaluate
+    from .evaluate import evaluate  # after _need_torch (see above)
     log = (lambda msg: None) if quiet else (lambda msg: click.echo(msg, err=True))
     reports = evaluate(list(run_dirs), list(data), out, split=split, val_split=val_split,
                        views_per_instance=views, seed=seed, size_m=list(size_m) or None,
@@ -224,10 +207,9 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
                    "run's mean shape in a rendered view]")
 @click.option("--points", "n_points", type=int, default=4096, show_default=True,
               help="Points in points.ply.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-              show_default=True)
+@_device
 @click.option("--no-preview", is_flag=True, help="Skip preview.png.")
-@click.option("--quiet", is_flag=True, help="Only errors.")
+@_quiet_only_errors
 @click.version_option(package_name="s3d")
 @_clean_errors("s3d-predict", _predict_errors)
 def predict_main(run_dir, image, mask, out, size_m, threshold, fill, n_points, device,
@@ -235,7 +217,7 @@ def predict_main(run_dir, image, mask, out, size_m, threshold, fill, n_points, d
     """Predict 3D shape and viewpoint from IMAGE (a rendered 64x64 view, a photo
     with --mask, or a folder of images) with the run RUN_DIR; writes
     voxels.npy, mesh.obj, mesh.ply, points.ply, pose.json and preview.png."""
-    from .predict import predict
+    from .predict import predict  # after _need_torch (see above)
     log = (lambda msg: None) if quiet else (lambda msg: click.echo(msg, err=True))
     done = predict(run_dir, image, mask, out, size_m=size_m, threshold=threshold,
                    fill=fill, n_points=n_points, device=device, preview=not no_preview,
@@ -277,8 +259,7 @@ def _names(text):
               show_default="all cores", help="Render worker processes.")
 @click.option("--backend", type=click.Choice(["auto", "egl", "osmesa"]), default="auto",
               show_default=True)
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-              show_default=True)
+@_device
 @click.option("--views", type=click.IntRange(1, 24), default=2, show_default=True,
               help="Test views per instance in the evaluation.")
 @click.option("--no-pictures", is_flag=True, help="Skip the evaluation's PNG pictures.")
@@ -295,7 +276,7 @@ def reproduce_main(out, categories, config, methods, ablations, limit, steps, sp
     run and the 3D-supervised baseline (and the ablations), one evaluation of
     all, and results.md with Tables 1 and 2 beside the paper's numbers.
     Resumable: run the same command again after an interruption."""
-    from .reproduce import METHODS, reproduce
+    from .reproduce import METHODS, reproduce  # after _need_torch (see above)
     chosen = _names(methods) + ([m for m, v in METHODS.items() if v.ablation] if ablations else [])
     chosen = list(dict.fromkeys(chosen))
     done = reproduce(out, _names(categories), config=config, methods=chosen, limit=limit,

@@ -2,9 +2,11 @@
 
 A configuration is a :class:`TrainConfig` with two tables, ``[model]``
 (:class:`ModelConfig`) and ``[data]`` (:class:`DataConfig`), and the training
-schedule at the top level.  Every field carries its allowed range; loading
+schedule at the top level, declared with the settings kit
+(:mod:`s3d_data.settings`): every field carries its allowed range; loading
 rejects unknown keys, wrong types and values out of range with a
-:class:`ConfigError` that names the key.
+:class:`ConfigError` that names the key; ``cfg.replace(...)`` checks the
+same way; ``cfg.to_toml(header)`` writes a file that loads back.
 
 Presets (``smoke``, ``cpu``, ``paper``) are defined here; ``s3d_model/configs``
 holds the same presets as TOML files to copy and edit, shipped as package
@@ -15,61 +17,47 @@ top-level ``base = "cpu"`` and override only some keys.
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
-from typing import Any
 
-from s3d_data.settings import check_scalar, plain
+from s3d_data.settings import Settings, SettingsError, read_toml, setting, table
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
-
-
-class ConfigError(ValueError):
+class ConfigError(SettingsError):
     """A configuration that cannot be used; the message names the key and why."""
 
 
-def _f(default, lo=None, hi=None, choices=None, length=None):
-    """A dataclass field carrying its allowed range for validation.
-
-    length: for list fields, the allowed number of items as (min, max).
-    """
-    meta = {"range": (lo, hi), "choices": choices, "length": length}
-    if isinstance(default, (list, tuple)):
-        return field(default=tuple(default), metadata=meta)
-    return field(default=default, metadata=meta)
+class _Config(Settings):
+    error = ConfigError
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(_Config):
     """The network (paper, "Network architecture"); layer sizes are the
     paper's and are multiplied by ``width`` (at least 1 unit each)."""
 
-    width: float = _f(1.0, 0.03125, 8.0)
+    width: float = setting(1.0, 0.03125, 8.0)
     """Multiplier of every channel count and hidden size below (not of the
     3 outputs of the pose head or the 1 output channel of the decoder)."""
-    encoder_channels: tuple = _f((64, 128, 256), 1, 4096, length=(1, 6))
+    encoder_channels: tuple = setting((64, 128, 256), 1, 4096, length=(1, 6))
     """Channels of the 2D conv layers (5x5, stride 2, padding 2, LeakyReLU
     0.2); each halves the image side (64 -> 32 -> 16 -> 8)."""
-    bottleneck: tuple = _f((512, 512, 256), 1, 65536, length=(1, 6))
+    bottleneck: tuple = setting((512, 512, 256), 1, 65536, length=(1, 6))
     """Units of the fully connected bottleneck layers (LeakyReLU 0.2); the
     last is the shared code that the pose head and the decoder read."""
-    pose_hidden: int = _f(256, 1, 65536)
+    pose_hidden: int = setting(256, 1, 65536)
     """Hidden units of the 2-layer viewpoint head.  Its output layer gives
     (cos az, sin az) (azimuth = atan2, so 359 deg and 1 deg are neighbours, no
     wrap in the loss) and an elevation logit mapped by a sigmoid onto the
     dataset's elevation range (manifest spec)."""
-    pose_hypotheses: int = _f(1, 1, 32)
+    pose_hypotheses: int = setting(1, 1, 32)
     """Azimuth/elevation hypotheses of the viewpoint head.  1 is the paper.
     With M > 1 the head predicts M poses whose azimuth biases start evenly
     spread around the circle, the silhouette loss takes the best of them per
     image, and a selector (M logits, trained with cross-entropy to pick the
     best) chooses the one used at test time.  This is the remedy for the pose
     collapse of a single regressor (note in s3d_model/trainer.py)."""
-    pose_select: str = _f("selector", choices=("selector", "silhouette"))
+    pose_select: str = setting("selector", choices=("selector", "silhouette"))
     """How one of the M > 1 hypotheses is chosen at test time (validation,
     prediction): ``selector``, the selector's logits (from the image alone);
     ``silhouette``, the hypothesis whose projection of a shape
@@ -78,27 +66,27 @@ class ModelConfig:
     which a silhouette-supervised method has at test time as in training (no
     pose or 3D label); without a mask (plain ``model(rgb)``) the selector is
     used."""
-    pose_select_shape: str = _f("predicted", choices=("predicted", "meanshape"))
+    pose_select_shape: str = setting("predicted", choices=("predicted", "meanshape"))
     """The shape ``pose_select = "silhouette"`` projects: the ``predicted`` V
     or the ``meanshape``."""
-    decoder_fc: int = _f(512, 64, 65536)
+    decoder_fc: int = setting(512, 64, 65536)
     """Units of the decoder's fully connected layer; it is reshaped to
     (decoder_fc / 64, 4, 4, 4) after width scaling (so it must give >= 64)."""
-    decoder_channels: tuple = _f((256, 128), 1, 4096, length=(1, 4))
+    decoder_channels: tuple = setting((256, 128), 1, 4096, length=(1, 4))
     """Channels of the 3D up-convolutions (4^3 kernels, stride 2, padding 1,
     LeakyReLU 0.2), each doubling the grid side; a last up-convolution to 1
     channel follows, so len + 1 layers go from 4^3 to 4 * 2^(len+1) (32^3 for
     the default 2).  The last layer starts at zero: the first prediction is
     exactly the mean shape."""
-    residual: str = _f("clamp", choices=("clamp", "logit"))
+    residual: str = setting("clamp", choices=("clamp", "logit"))
     """How the residual dV meets the mean shape V^: ``clamp`` is the paper's
     V = clamp(V^ + dV, 0, 1) (gradients stop where the sum is outside [0, 1]);
     ``logit`` is V = sigmoid(logit(V^) + dV) with V^ clipped to [0.01, 0.99]
     (always differentiable, dV in logit units)."""
-    residual_bound: float = _f(0.0, 0.0, 100.0)
+    residual_bound: float = setting(0.0, 0.0, 100.0)
     """When > 0, dV = residual_bound * tanh(raw): the decoder can move the mean
     shape at most this far, so it cannot absorb the pose.  0 = unbounded."""
-    shape_prior: str = _f("meanshape", choices=("meanshape", "none"))
+    shape_prior: str = setting("meanshape", choices=("meanshape", "none"))
     """``meanshape``: V is the mean shape plus the residual (``residual``
     says how).  ``none``: the paper's ablation without the mean shape, the
     decoder predicts the whole shape, V = sigmoid(dV) (0.5 everywhere at the
@@ -107,32 +95,32 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
-class DataConfig:
+class DataConfig(_Config):
     """What the trainer reads and at what resolution it compares silhouettes."""
 
-    views_per_instance: int = _f(1, 1, 24)
+    views_per_instance: int = setting(1, 1, 24)
     """Training views per model, drawn once per model from (seed, model id)
     and fixed for the whole run (1: the paper's one fixed view per instance)."""
-    val_views_per_instance: int = _f(4, 1, 24)
+    val_views_per_instance: int = setting(4, 1, 24)
     """Views per val model used for validation, fixed the same way."""
-    val_models: int = _f(0, 0, 1_000_000)
+    val_models: int = setting(0, 0, 1_000_000)
     """Validate on at most this many val models (the first by id); 0 = all."""
-    batch_size: int = _f(32, 1, 65536)
+    batch_size: int = setting(32, 1, 65536)
     """Images per training step."""
-    silhouette_size: int = _f(64, 8, 1024)
+    silhouette_size: int = setting(64, 8, 1024)
     """Side of the silhouettes the loss compares: the projection renders at
     this size with K scaled to it, the masks are box-filtered down to it.
     Must divide the dataset's image size."""
-    depth_samples: int = _f(64, 4, 1024)
+    depth_samples: int = setting(64, 4, 1024)
     """Samples per ray of the differentiable projection (2 N keeps the
     spacing under a voxel on the longest chord)."""
-    hypothesis_size: int = _f(16, 4, 1024)
+    hypothesis_size: int = setting(16, 4, 1024)
     """Side of the silhouettes that score the pose hypotheses to pick the
     best per image (pose_hypotheses > 1; no gradients, so coarser and cheaper
     than silhouette_size, which it must divide)."""
-    hypothesis_depth_samples: int = _f(16, 4, 1024)
+    hypothesis_depth_samples: int = setting(16, 4, 1024)
     """Samples per ray when scoring the pose hypotheses."""
-    hypothesis_shape: str = _f("predicted", choices=("predicted", "meanshape"))
+    hypothesis_shape: str = setting("predicted", choices=("predicted", "meanshape"))
     """The shape projected to score the hypotheses in training: the
     ``predicted`` V, or the ``meanshape`` (as in stage 1, where V is the mean
     shape; in stage 2 this keeps the pose targets from following a shape
@@ -140,80 +128,94 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(_Config):
     """A training run: the network, the data and the schedule."""
 
-    name: str = _f("custom")
+    name: str = setting("custom")
     """Name of the configuration (the preset's name, or the file's)."""
-    seed: int = _f(0, 0, 2**63 - 1)
+    seed: int = setting(0, 0, 2**63 - 1)
     """Seed of the initial weights, the fixed views and the batch order."""
-    supervision: str = _f("silhouette", choices=("silhouette", "voxels"))
+    supervision: str = setting("silhouette", choices=("silhouette", "voxels"))
     """``silhouette``: the method (masks only, no 3D or pose labels).
     ``voxels``: the paper's "3D supervision" baseline: binary cross-entropy of
     V against the ground-truth voxels and a loss on the ground-truth pose
     (needs a dataset with voxels and cameras)."""
-    steps: int = _f(2000, 1, 100_000_000)
+    steps: int = setting(2000, 1, 100_000_000)
     """Total optimiser steps (both stages)."""
-    pose_steps: int = _f(500, 0, 100_000_000)
+    pose_steps: int = setting(500, 0, 100_000_000)
     """Stage 1: the first ``pose_steps`` steps train only the encoder and the
     viewpoint head, the decoder is frozen (so the shape is the mean shape);
     stage 2 trains everything.  0 skips stage 1."""
-    lr_encoder: float = _f(1e-3, 0.0, 10.0)
+    lr_encoder: float = setting(1e-3, 0.0, 10.0)
     """Adam learning rate of the encoder and bottleneck."""
-    lr_pose: float = _f(1e-3, 0.0, 10.0)
+    lr_pose: float = setting(1e-3, 0.0, 10.0)
     """Adam learning rate of the viewpoint head."""
-    lr_decoder: float = _f(1e-3, 0.0, 10.0)
+    lr_decoder: float = setting(1e-3, 0.0, 10.0)
     """Adam learning rate of the shape decoder (stage 2)."""
-    stage2_encoder_lr_scale: float = _f(1.0, 0.0, 10.0)
+    stage2_encoder_lr_scale: float = setting(1.0, 0.0, 10.0)
     """In stage 2 the encoder and viewpoint head learn at their rate times
     this (< 1 keeps the pose learned in stage 1 from drifting)."""
-    lr_schedule: str = _f("constant", choices=("constant", "cosine"))
+    lr_schedule: str = setting("constant", choices=("constant", "cosine"))
     """``constant``, or ``cosine`` decay to 0 over all steps (after warm-up)."""
-    warmup_steps: int = _f(0, 0, 100_000_000)
+    warmup_steps: int = setting(0, 0, 100_000_000)
     """Linear learning-rate warm-up from 0 at the start of the run."""
-    weight_decay: float = _f(0.0, 0.0, 1.0)
+    weight_decay: float = setting(0.0, 0.0, 1.0)
     """Adam L2 weight decay, all parameters."""
-    grad_clip: float = _f(0.0, 0.0, 1e6)
+    grad_clip: float = setting(0.0, 0.0, 1e6)
     """Clip the global gradient norm to this; 0 = no clipping."""
-    residual_l2: float = _f(0.0, 0.0, 1e6)
+    residual_l2: float = setting(0.0, 0.0, 1e6)
     """Weight of the penalty mean(dV^2) on the decoder's residual (stage 2)."""
-    selector_weight: float = _f(0.1, 0.0, 100.0)
+    selector_weight: float = setting(0.1, 0.0, 100.0)
     """Weight of the selector's cross-entropy (pose_hypotheses > 1)."""
-    log_every: int = _f(10, 1, 100_000_000)
+    log_every: int = setting(10, 1, 100_000_000)
     """Write a line to metrics.jsonl every this many steps."""
-    val_every: int = _f(200, 1, 100_000_000)
+    val_every: int = setting(200, 1, 100_000_000)
     """Validate every this many steps (and at the last step)."""
-    checkpoint_every: int = _f(200, 1, 100_000_000)
+    checkpoint_every: int = setting(200, 1, 100_000_000)
     """Write RUN_DIR/checkpoint.pt every this many steps (and at the end)."""
-    collapse_min_steps: int = _f(100, 0, 100_000_000)
+    collapse_min_steps: int = setting(100, 0, 100_000_000)
     """No collapse check before this step, and the narrow-spread check only
     after max(pose_steps, this) steps: an untrained or barely trained head
     predicts a narrow spread and the first validations are noise, so a run
     whose pose stage is too short to judge (the smoke preset's 3 steps) is
     not judged, and the log says so instead of warning."""
-    collapse_min_spread_deg: float = _f(30.0, 0.0, 180.0)
+    collapse_min_spread_deg: float = setting(30.0, 0.0, 180.0)
     """Collapse warning when the circular spread (degrees) of the azimuths
     predicted on the val views falls below this, although the true ones cover
     the circle."""
-    collapse_pose_rise_deg: float = _f(15.0, 0.0, 180.0)
+    collapse_pose_rise_deg: float = setting(15.0, 0.0, 180.0)
     """Collapse warning when the val median pose error rises this far above
     its best while the training loss keeps falling."""
-    stop_on_collapse: bool = _f(False)
+    stop_on_collapse: bool = setting(False)
     """Stop training at the first collapse warning (otherwise warn and go on)."""
-    amp: bool = _f(False)
+    amp: bool = setting(False)
     """bfloat16 autocast on CUDA (ignored on CPU)."""
-    model: ModelConfig = field(default_factory=ModelConfig)
-    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = table(ModelConfig)
+    data: DataConfig = table(DataConfig)
 
-    def to_dict(self) -> dict:
-        return plain(dataclasses.asdict(self))
+    def check(self) -> None:
+        if self.pose_steps > self.steps:
+            raise ConfigError(f"pose_steps = {self.pose_steps} is more than steps = {self.steps}")
+        d = self.data
+        if d.hypothesis_size > d.silhouette_size or d.silhouette_size % d.hypothesis_size:
+            raise ConfigError(f"[data] hypothesis_size = {d.hypothesis_size} must divide "
+                              f"silhouette_size = {d.silhouette_size}")
+        m = self.model
+        if m.shape_prior == "none":
+            for key, value in (("[model] pose_select_shape", m.pose_select_shape),
+                               ("[data] hypothesis_shape", d.hypothesis_shape)):
+                if value == "meanshape":
+                    raise ConfigError(f'{key} = "meanshape" needs [model] shape_prior = '
+                                      f'"meanshape", not "none"')
+        if scaled(m.decoder_fc, m.width) < 64:
+            raise ConfigError(f"[model] decoder_fc = {m.decoder_fc} at width = {m.width:g} "
+                              f"gives {scaled(m.decoder_fc, m.width)} units; it must give at "
+                              "least 64 (reshaped to (C, 4, 4, 4))")
 
-    def replace(self, **changes) -> "TrainConfig":
-        """A copy with top-level fields changed, validated."""
-        return config_from_dict({**self.to_dict(), **changes}, origin=self.name)
 
-
-_SECTIONS = {"model": ModelConfig, "data": DataConfig}
+def scaled(units: int, width: float) -> int:
+    """``units * width``, rounded, at least 1: a layer's size at ``width``."""
+    return max(1, int(round(units * width)))
 
 
 # --------------------------------------------------------------------------- presets
@@ -258,105 +260,36 @@ def preset(name: str) -> TrainConfig:
     """The preset ``smoke``, ``cpu`` or ``paper``."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; choose {', '.join(PRESETS)} or a .toml file")
-    return config_from_dict(PRESETS[name], origin=f"preset {name}")
-
-
-# --------------------------------------------------------------------------- validation
-
-def _check_scalar(key: str, value: Any, default: Any, meta: dict):
-    return check_scalar(key, value, default, meta, ConfigError)
-
-
-def _check_value(where: str, fld: dataclasses.Field, value: Any):
-    key = f"{where}{fld.name}"
-    default = fld.default
-    meta = fld.metadata
-    if isinstance(default, tuple):
-        lo_n, hi_n = meta.get("length") or (len(default), len(default))
-        if not isinstance(value, (list, tuple)) or not lo_n <= len(value) <= hi_n:
-            n = f"{lo_n}" if lo_n == hi_n else f"{lo_n} to {hi_n}"
-            raise ConfigError(f"{key} = {value!r}: expected a list of {n} numbers")
-        return tuple(_check_scalar(f"{key}[{i}]", v, default[0], meta) for i, v in enumerate(value))
-    return _check_scalar(key, value, default, meta)
-
-
-def _build(cls, data: Any, where: str):
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where.rstrip('. ') or 'config'}: expected a table, got {data!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in _SECTIONS}
-    unknown = sorted(set(data) - set(fields) - (set(_SECTIONS) if cls is TrainConfig else set()))
-    if unknown:
-        allowed = list(fields) + (list(_SECTIONS) if cls is TrainConfig else [])
-        raise ConfigError(f"{where}{unknown[0]}: unknown key; allowed keys: {', '.join(allowed)}")
-    return {name: _check_value(where, fields[name], value)
-            for name, value in data.items() if name in fields}
-
-
-def validate(cfg: TrainConfig) -> None:
-    """Checks that involve several fields; raises :class:`ConfigError`."""
-    if cfg.pose_steps > cfg.steps:
-        raise ConfigError(f"pose_steps = {cfg.pose_steps} is more than steps = {cfg.steps}")
-    d = cfg.data
-    if d.hypothesis_size > d.silhouette_size or d.silhouette_size % d.hypothesis_size:
-        raise ConfigError(f"[data] hypothesis_size = {d.hypothesis_size} must divide "
-                          f"silhouette_size = {d.silhouette_size}")
-    m = cfg.model
-    if m.shape_prior == "none":
-        for key, value in (("[model] pose_select_shape", m.pose_select_shape),
-                           ("[data] hypothesis_shape", d.hypothesis_shape)):
-            if value == "meanshape":
-                raise ConfigError(f'{key} = "meanshape" needs [model] shape_prior = '
-                                  f'"meanshape", not "none"')
-    if scaled(m.decoder_fc, m.width) < 64:
-        raise ConfigError(f"[model] decoder_fc = {m.decoder_fc} at width = {m.width:g} gives "
-                          f"{scaled(m.decoder_fc, m.width)} units; it must give at least 64 "
-                          "(reshaped to (C, 4, 4, 4))")
-
-
-def scaled(units: int, width: float) -> int:
-    """``units * width``, rounded, at least 1."""
-    return max(1, int(round(units * width)))
+    return TrainConfig.from_dict(PRESETS[name], origin=f"preset {name}")
 
 
 def config_from_dict(data: dict, origin: str = "<config>") -> TrainConfig:
-    """Build and validate a :class:`TrainConfig` from nested plain data.
+    """A :class:`TrainConfig` from nested plain data, every value checked.
 
     A top-level ``base`` names a preset to start from; the other keys
-    override it (tables merge key by key).  origin: named in error messages.
+    override it (tables merge key by key).  A ``[run]`` table (the
+    provenance the trainer writes into RUN_DIR/config.toml) is skipped.
+    origin: named in error messages.
     """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{origin}: expected a table, got {data!r}")
+    data = {k: v for k, v in data.items() if k != "run"}
+    base = data.pop("base", None)
+    if base is None:
+        return TrainConfig.from_dict(data, origin)
     try:
-        if not isinstance(data, dict):
-            raise ConfigError(f"expected a table, got {data!r}")
-        data = dict(data)
-        data.pop("run", None)  # provenance written by the trainer into RUN_DIR/config.toml
-        base = data.pop("base", None)
-        if base is not None:
-            if base not in PRESETS:
-                raise ConfigError(f"base = {base!r}: allowed values are "
-                                  f"{', '.join(map(repr, PRESETS))}")
-            merged = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PRESETS[base].items()}
-            for k, v in data.items():
-                if k in _SECTIONS and isinstance(v, dict):
-                    merged[k] = {**merged.get(k, {}), **v}
-                else:
-                    merged[k] = v
-            data = merged
-        top = _build(TrainConfig, data, "")
-        sections = {name: cls(**_build(cls, data.get(name, {}), f"[{name}] "))
-                    for name, cls in _SECTIONS.items()}
-        cfg = TrainConfig(**top, **sections)
-        validate(cfg)
+        if base not in PRESETS:
+            raise ConfigError(f"base = {base!r}: allowed values are "
+                              f"{', '.join(map(repr, PRESETS))}")
+        return preset(base).replace(**data)
     except ConfigError as e:
         raise ConfigError(f"{origin}: {e}") from None
-    return cfg
 
 
 def config_path(name: str) -> Path:
     """Path of the example TOML file of preset ``name``, shipped with the
     package (``s3d_model/configs/<name>.toml``, package data): a file to copy
     and edit."""
-    from importlib import resources
-
     res = resources.files("s3d_model").joinpath("configs", f"{name}.toml")
     if name not in PRESETS or not res.is_file():
         raise ConfigError(f"no example config {name!r}; the package ships "
@@ -366,7 +299,8 @@ def config_path(name: str) -> Path:
 
 def load_config(source: str | Path | TrainConfig) -> TrainConfig:
     """A preset name (``smoke``, ``cpu``, ``paper``), a TOML file path, or a
-    :class:`TrainConfig` (returned as is).
+    :class:`TrainConfig` (returned as is).  A file's ``name`` defaults to its
+    stem.
 
     Raises :class:`ConfigError` naming the file and key for a missing file,
     bad TOML, unknown keys, wrong types or values out of range.
@@ -380,63 +314,6 @@ def load_config(source: str | Path | TrainConfig) -> TrainConfig:
     if path.suffix != ".toml" and not path.exists():
         raise ConfigError(f"unknown config {text_source!r}: choose {', '.join(PRESETS)} "
                           "or a .toml file")
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read ({e.strerror or e})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    data = read_toml(path, ConfigError, "config")
     data.setdefault("name", path.stem)
     return config_from_dict(data, origin=str(path))
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return str(v)
-
-
-def to_toml(cfg: TrainConfig, header: dict | None = None) -> str:
-    """TOML text of ``cfg`` (every field), loadable with :func:`load_config`.
-
-    header: provenance (manifest hash, package versions, ...) written under a
-    last ``[run]`` table; :func:`load_config` ignores that table.
-    """
-    d = cfg.to_dict()
-    lines = []
-    for k, v in d.items():
-        if k not in _SECTIONS:
-            lines.append(f"{k} = {_toml_value(v)}")
-    for name in _SECTIONS:
-        lines.append("")
-        lines.append(f"[{name}]")
-        for k, v in d[name].items():
-            lines.append(f"{k} = {_toml_value(v)}")
-    if header:
-        lines.append("")
-        lines.append("[run]")
-        for k, v in header.items():
-            if isinstance(v, dict):
-                continue
-            lines.append(f"{k} = {_toml_value(v)}")
-        for k, v in header.items():
-            if isinstance(v, dict):
-                lines.append("")
-                lines.append(f"[run.{k}]")
-                for kk, vv in v.items():
-                    lines.append(f"{_toml_key(kk)} = {_toml_value(vv)}")
-    return "\n".join(lines) + "\n"
-
-
-def _toml_key(k: str) -> str:
-    return k if k.replace("_", "").replace("-", "").isalnum() else _toml_value(k)

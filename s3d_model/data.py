@@ -25,6 +25,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from s3d_data import shards
+from s3d_data.cameras import stable_hash
 from s3d_data.files import file_sha256
 
 
@@ -128,8 +130,6 @@ def resolve_dataset_dir(path) -> Path:
 
 def dataset_info(path, require_meanshape=True) -> DatasetInfo:
     """Read and check a dataset's manifest (and mean shape)."""
-    from s3d_data import shards
-
     path = resolve_dataset_dir(path)
     try:
         manifest = shards.read_manifest(path)
@@ -170,8 +170,6 @@ def dataset_info(path, require_meanshape=True) -> DatasetInfo:
 def choose_views(available, k, seed, model_id):
     """``k`` of the view numbers ``available``, drawn from (seed, model id)
     alone (so a model keeps its views whatever else is loaded)."""
-    from s3d_data.cameras import stable_hash
-
     h = stable_hash(model_id)
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, int(seed) >> 32, h & 0xFFFFFFFF, h >> 32])
     available = sorted(available)
@@ -183,8 +181,6 @@ def _split_index(info: DatasetInfo, split, stack):
     """Member headers of the split's shards, without reading any data:
     {model_id: (tarfile, {field: TarInfo})}.  Keys and fields as CONVENTIONS
     ("Dataset on disk"): member ``<model_id>.<field>``, the key has no dots."""
-    from s3d_data import shards
-
     try:
         paths = shards.shard_paths(info.path, split)
     except ValueError as e:  # DatasetError
@@ -245,8 +241,6 @@ def load_views(info: DatasetInfo, split, views_per_instance=1, seed=0, max_model
     Raises :class:`DataError` when the split is empty or the views disagree
     with the manifest (image size, voxel size).
     """
-    from s3d_data import shards
-
     rgb, mask, K, R, t, az, el, midx, vox, vnum = [], [], [], [], [], [], [], [], [], []
     has_pose = has_vox = True
     n = info.meanshape.shape[0] if info.meanshape is not None else None

@@ -7,7 +7,7 @@ For a run directory of ``s3d-train`` and a dataset of ``s3d-data render``:
    evaluated (**test**) split; the network predicts occupancy and pose for
    each (the selector's hypothesis).
 2. The binarisation threshold is the best of a sweep on **val** and is then
-   applied unchanged to test (:func:`s3d_model.evalmetrics.threshold_on_val`).
+   applied unchanged to test (:func:`s3d_model.metrics.threshold_on_val`).
    The mean-shape baseline (the dataset's ``meanshape.npy``, the train
    split's mean) gets its own threshold chosen the same way on val.
 3. Pose: geodesic error of R, Med-Err and Acc pi/6; the floor beside it is
@@ -38,18 +38,24 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import sys
 import time
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from s3d_data.files import atomic_write_bytes, atomic_write_text
+from s3d_data.files import (DeviceError, atomic_write_npz, atomic_write_png, atomic_write_text,
+                            resolve_device, staged_dir)
 
-from . import evalmetrics as E
+from . import metrics as E
+from . import viz
+from .config import TrainConfig
+from .data import DataError, ViewSet, batches, dataset_info, load_views, resolve_dataset_dir
+from .network import S3DNet
+from .run import CHECKPOINT, RunError, load_checkpoint, model_from_checkpoint
 
 REPORT_FORMAT = "s3d-eval-report/1"
 N_EXAMPLES = 8
@@ -57,15 +63,6 @@ N_EXAMPLES = 8
 
 class EvalError(ValueError):
     """An evaluation that cannot run; the message says why."""
-
-
-# --------------------------------------------------------------------------- files
-
-def atomic_savez(path: Path, **arrays):
-    import io
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
 
 
 def _jsonable(obj):
@@ -90,8 +87,6 @@ def _jsonable(obj):
 def load_run(run_dir, device="cpu"):
     """(checkpoint dict, model in eval mode) of a run directory (or a
     checkpoint file); :class:`EvalError` with a one-line reason otherwise."""
-    from .trainer import CHECKPOINT, TrainError, load_checkpoint, model_from_checkpoint
-
     run_dir = Path(run_dir)
     if not run_dir.exists():
         raise EvalError(f"{run_dir}: no such run directory")
@@ -100,7 +95,7 @@ def load_run(run_dir, device="cpu"):
     try:
         ckpt = load_checkpoint(run_dir)
         model = model_from_checkpoint(ckpt, device)
-    except TrainError as e:
+    except RunError as e:
         raise EvalError(str(e)) from None
     except (KeyError, RuntimeError, ValueError) as e:
         raise EvalError(f"{run_dir}: the checkpoint does not match this version of s3d_model "
@@ -108,22 +103,18 @@ def load_run(run_dir, device="cpu"):
     return ckpt, model
 
 
-def resolve_device(name="auto"):
-    import torch
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise EvalError("--device cuda: no CUDA device is available; use --device cpu")
-    if name not in ("cpu", "cuda"):
-        raise EvalError(f"unknown device {name!r}; choose cpu, cuda or auto")
-    return torch.device(name)
+def device_of(name="auto"):
+    """:func:`s3d_data.files.resolve_device`, its errors as :class:`EvalError`."""
+    try:
+        return resolve_device(name)
+    except DeviceError as e:
+        raise EvalError(str(e)) from None
 
 
 def dataset_for_run(data_dir, category=None):
     """The dataset directory for a run: ``data_dir`` itself, or its
     sub-directory named after the run's category (``s3d-data render --out
     data`` writes ``data/<category>``), or its only dataset."""
-    from .data import DataError, resolve_dataset_dir
     data_dir = Path(data_dir)
     if category and not (data_dir / "manifest.json").is_file() \
             and (data_dir / category / "manifest.json").is_file():
@@ -135,7 +126,6 @@ def dataset_for_run(data_dir, category=None):
 
 
 def _load_split(info, split, views_per_instance, seed, required=True):
-    from .data import DataError, load_views
     try:
         return load_views(info, split, views_per_instance, seed)
     except DataError as e:
@@ -180,9 +170,6 @@ def predict_viewset(model, views, device="cpu", batch_size=64, distance=None, si
     ``elevation_gt``, ``R_gt``; with voxels ``gt_index`` (M,) into
     ``views.voxels``.
     """
-    import torch
-    from .data import batches
-
     acc = {k: [] for k in ("occupancy", "azimuth", "elevation", "R", "hyp_R", "R_selector",
                            "R_silhouette")}
     model.eval()
@@ -235,30 +222,36 @@ def _nanmean(x):
     return float(x.mean()) if x.size else math.nan
 
 
-# --------------------------------------------------------------------------- one run
+# --------------------------------------------------------------------------- one run, in steps
 
-def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_instance=2,
-                 seed=0, size_m=None, device="auto", threshold=None,
-                 thresholds=E.DEFAULT_THRESHOLDS, n_points=E.DEFAULT_POINTS, batch_size=64,
-                 log=None):
-    """Evaluate one run; returns (report dict, predictions, val predictions or None, extras).
+@dataclass
+class Subject:
+    """What one evaluation looks at: the run, its network and the data."""
 
-    The report (``report.json``) holds at least ``iou``, ``iou_threshold``,
-    ``meanshape_iou``, ``pose_median_deg``, ``pose_acc_pi6``, ``hausdorff``,
-    ``n_instances``, ``n_views``, the run's ``config`` and the dataset's
-    manifest sha256 (``dataset.manifest_sha256``).
-    threshold: fix the threshold instead of choosing it on val (recorded
-      as ``iou_threshold_source = "fixed"``).
-    """
-    log = log or (lambda msg: None)
-    t0 = time.time()
-    dev = resolve_device(device)
+    run_dir: Path
+    ckpt: dict
+    model: S3DNet
+    info: object
+    """The dataset (:class:`s3d_model.data.DatasetInfo`)."""
+    same_dataset: bool
+    test: ViewSet
+    val: ViewSet | None
+    meanshape: np.ndarray
+    meanshape_source: str
+    distance: float
+    device: object
+
+
+def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
+                 device, log) -> Subject:
+    """Step 1, the checks: the run, its dataset and the views of both
+    splits, or an :class:`EvalError` saying what does not fit."""
+    dev = device_of(device)
     ckpt, model = load_run(run_dir, dev)
-    meta = ckpt.get("meta", {})
-    from .data import DataError, dataset_info
-    path = dataset_for_run(data_dir, meta.get("category"))
+    meta = ckpt["meta"]
     try:
-        info = dataset_info(path, require_meanshape=False)
+        info = dataset_info(dataset_for_run(data_dir, meta.get("category")),
+                            require_meanshape=False)
     except DataError as e:
         raise EvalError(str(e)) from None
     if info.image_only:
@@ -278,7 +271,6 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
     if split == val_split and threshold is None:
         log(f"s3d-eval: warning: the threshold is chosen on {val_split} and reported on the "
             "same split; the IoU is optimistic")
-
     log(f"s3d-eval: {run_dir}: loading {split} and {val_split} views of {info.path}")
     test = _load_split(info, split, views_per_instance, seed)
     try:
@@ -291,105 +283,83 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
     for name, vs in ((split, test), (val_split, val)):
         if vs is not None and not (vs.has_voxels and vs.has_pose):
             raise EvalError(f"{info.path}: the {name} split has no voxels or cameras")
-    cfg = ckpt.get("config", {})
-    distance = float(meta.get("distance") or info.distance or 2.0)
-    data_cfg = cfg.get("data", {}) if isinstance(cfg, dict) else {}
-    sel_args = dict(distance=distance, size=int(data_cfg.get("silhouette_size", 32)),
-                    depth_samples=int(data_cfg.get("depth_samples", 32)))
-    P = predict_viewset(model, test, dev, batch_size, **sel_args)
-    PV = predict_viewset(model, val, dev, batch_size, **sel_args) if val is not None else None
-    gt_test = test.voxels.numpy()
-    gt_of_test = gt_test[P["gt_index"]]
-    meanshape = info.meanshape if info.meanshape is not None else ms_model
-    ms_source = "dataset meanshape.npy" if info.meanshape is not None else "run checkpoint"
+    if info.meanshape is not None:
+        meanshape, ms_source = info.meanshape, "dataset meanshape.npy"
+    else:
+        meanshape, ms_source = ms_model, "run checkpoint"
+    return Subject(Path(run_dir), ckpt, model, info, same, test, val, meanshape, ms_source,
+                   float(meta["distance"]), dev)
 
-    # ---- shape: threshold on val, applied unchanged to test
+
+def predictions(sub: Subject, batch_size=64):
+    """Step 2: the network's predictions of the test and the val views."""
+    data = TrainConfig.from_dict(sub.ckpt["config"], origin="checkpoint config").data
+    args = dict(distance=sub.distance, size=data.silhouette_size,
+                depth_samples=data.depth_samples)
+    P = predict_viewset(sub.model, sub.test, sub.device, batch_size, **args)
+    PV = predict_viewset(sub.model, sub.val, sub.device, batch_size, **args) \
+        if sub.val is not None else None
+    return P, PV
+
+
+def shape_numbers(sub: Subject, P, PV, threshold, thresholds, val_split) -> dict:
+    """Step 3, shape: each threshold (the network's, the mean shape's)
+    chosen on val and applied unchanged to test; IoUs per view into P / PV."""
+    gt_of_test = sub.test.voxels.numpy()[P["gt_index"]]
     if PV is not None:
-        gt_val = val.voxels.numpy()[PV["gt_index"]]
-        ms_val = np.broadcast_to(meanshape, gt_val.shape)
+        gt_val = sub.val.voxels.numpy()[PV["gt_index"]]
         if threshold is None:
             th, sweep = E.choose_threshold(PV["occupancy"], gt_val, thresholds)
             source = val_split
         else:
-            th, sweep, source = float(threshold), E.iou_sweep(PV["occupancy"], gt_val,
-                                                              thresholds), "fixed"
-        ms_th, ms_sweep = E.choose_threshold(ms_val, gt_val, thresholds)
+            th, source = float(threshold), "fixed"
+            sweep = E.iou_sweep(PV["occupancy"], gt_val, thresholds)
+        ms_th, ms_sweep = E.choose_threshold(np.broadcast_to(sub.meanshape, gt_val.shape),
+                                             gt_val, thresholds)
         if threshold is not None:
             ms_th = float(threshold)
+        PV["iou"] = E.voxel_iou(PV["occupancy"], gt_val, th)
     else:
         th, sweep, source = float(threshold), {}, "fixed"
         ms_th, ms_sweep = float(threshold), {}
-    iou = E.voxel_iou(P["occupancy"], gt_of_test, th)
-    ms_test = np.broadcast_to(meanshape, gt_of_test.shape)
-    ms_iou = E.voxel_iou(ms_test, gt_of_test, ms_th)
-    test_sweep = E.iou_sweep(P["occupancy"], gt_of_test, thresholds)  # for reference only
-    P["iou"] = iou
+    P["iou"] = E.voxel_iou(P["occupancy"], gt_of_test, th)
+    ms_iou = E.voxel_iou(np.broadcast_to(sub.meanshape, gt_of_test.shape), gt_of_test, ms_th)
+    return {
+        "iou": float(np.mean(P["iou"])), "iou_threshold": float(th),
+        "iou_threshold_source": source, "iou_sweep_val": sweep,
+        # the test sweep for reference only: never a threshold's choice
+        "iou_sweep_test_for_reference": E.iou_sweep(P["occupancy"], gt_of_test, thresholds),
+        "iou_at_0.5": float(np.mean(E.voxel_iou(P["occupancy"], gt_of_test, 0.5))),
+        "meanshape_iou": float(np.mean(ms_iou)), "meanshape_iou_threshold": float(ms_th),
+        "meanshape_iou_sweep_val": ms_sweep,
+    }
 
-    # ---- pose
+
+def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
+    """Step 4, pose: the geodesic errors of the chosen hypothesis (per view
+    into P / PV), of every test-time choice and of the best hypothesis, how
+    the wrong ones are wrong, and the best constant pose chosen on val."""
     err = E.rotation_error_deg(P["R"], P["R_gt"])
     P["pose_err_deg"] = err
     pose = E.pose_summary(err)
-    hyp_err = E.rotation_error_deg(P["hyp_R"], P["R_gt"][:, None])
-    oracle = E.pose_summary(hyp_err.min(1))
-    az_err = E.azimuth_error_deg(P["azimuth"], P["azimuth_gt"])
-    el_range = tuple(float(x) for x in model.elevation_range.cpu().tolist())
+    oracle = E.pose_summary(E.rotation_error_deg(P["hyp_R"], P["R_gt"][:, None]).min(1))
+    el_range = tuple(float(x) for x in sub.model.elevation_range.cpu().tolist())
     const_src = PV if PV is not None else P
     c_az, c_el = E.best_constant_pose(const_src["R_gt"], el_range)
-    const_err = E.rotation_error_deg(E.rotations(c_az, c_el)[None], P["R_gt"])
-    const = E.pose_summary(const_err)
+    const = E.pose_summary(E.rotation_error_deg(E.rotations(c_az, c_el)[None], P["R_gt"]))
     fails = E.pose_failures(err, P["azimuth"], P["azimuth_gt"])
     by = {"selector": E.pose_summary(E.rotation_error_deg(P["R_selector"], P["R_gt"]))}
     if "R_silhouette" in P:
         by["silhouette"] = E.pose_summary(E.rotation_error_deg(P["R_silhouette"], P["R_gt"]))
     if PV is not None:
-        PV["iou"] = E.voxel_iou(PV["occupancy"], gt_val, th)
         PV["pose_err_deg"] = E.rotation_error_deg(PV["R"], PV["R_gt"])
-
-    # ---- surfaces
-    log(f"s3d-eval: {run_dir}: surface distances of {len(iou)} views")
-    cache = {}
-    hd = _hausdorff_all(P["occupancy"], gt_test, P["gt_index"], th, n_points, cache)
-    P["hausdorff"] = hd
-    ms_hd = _hausdorff_all(np.broadcast_to(meanshape, (len(gt_test),) + meanshape.shape),
-                           gt_test, np.arange(len(gt_test)), ms_th, n_points, cache)
-    # the sampling floor: two independent samplings of the same true surface
-    floor = [E.mean_hausdorff(cache[g], E.surface_points(gt_test[g].astype(np.float32), 0.5,
-                                                         n_points, seed=10_000_019 + g))
-             for g in range(len(gt_test))]
-    scale_mm = 1000.0 * float(size_m) if size_m else None
-
-    report = {
-        "format": REPORT_FORMAT,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "run": {"dir": str(Path(run_dir).resolve()), "step": int(ckpt.get("step", 0)),
-                "config_name": cfg.get("name"), "supervision": cfg.get("supervision"),
-                "train_dataset": meta.get("dataset"),
-                "train_dataset_sha256": meta.get("manifest_sha256"),
-                "category": meta.get("category"), "versions": meta.get("versions")},
-        "config": cfg,
-        "dataset": {"path": str(info.path.resolve()), "category": info.category,
-                    "manifest_sha256": info.manifest_sha256, "same_as_training": same,
-                    "meanshape": ms_source},
-        "dataset_sha256": info.manifest_sha256,
-        "category": info.category,
-        "split": split, "val_split": val_split if PV is not None else None,
-        "views_per_instance": int(views_per_instance), "seed": int(seed),
-        "view_selection": "s3d_model.data.choose_views(seed, model id)",
-        "n_instances": len(test.model_ids), "n_views": int(len(iou)),
-        "n_val_instances": len(val.model_ids) if val is not None else 0,
-        "n_val_views": int(len(PV["iou"])) if PV is not None else 0,
-        # shape
-        "iou": float(np.mean(iou)), "iou_threshold": float(th), "iou_threshold_source": source,
-        "iou_sweep_val": sweep, "iou_sweep_test_for_reference": test_sweep,
-        "iou_at_0.5": float(np.mean(E.voxel_iou(P["occupancy"], gt_of_test, 0.5))),
-        "meanshape_iou": float(np.mean(ms_iou)), "meanshape_iou_threshold": float(ms_th),
-        "meanshape_iou_sweep_val": ms_sweep,
-        # pose
+    return {
         "pose_median_deg": pose["median_deg"], "pose_acc_pi6": pose["acc_pi6"],
         "pose_mean_deg": pose["mean_deg"],
-        "azimuth_median_deg": float(np.median(az_err)),
+        "azimuth_median_deg": float(np.median(E.azimuth_error_deg(P["azimuth"],
+                                                                  P["azimuth_gt"]))),
         "pose_oracle_median_deg": oracle["median_deg"], "pose_oracle_acc_pi6": oracle["acc_pi6"],
-        "pose_select": getattr(model.cfg, "pose_select", "selector"),
+        "pose_select": sub.model.cfg.pose_select,
         "pose_median_deg_by_choice": {k: v["median_deg"] for k, v in by.items()},
         "pose_wrong_frac": fails["wrong"], "pose_mirror_frac": fails["mirror"],
         "pose_flip_frac": fails["flip"],
@@ -397,7 +367,25 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
                           "chosen_on": val_split if PV is not None else split},
         "constant_pose_median_deg": const["median_deg"],
         "constant_pose_acc_pi6": const["acc_pi6"],
-        # surfaces
+    }, el_range
+
+
+def surface_numbers(sub: Subject, P, th, ms_th, n_points, size_m) -> dict:
+    """Step 5, surfaces: the mean symmetric Hausdorff distance of the
+    prediction (per view into P) and of the mean shape, and the floor of two
+    samplings of the same true surface."""
+    gt_test = sub.test.voxels.numpy()
+    ms = sub.meanshape
+    cache = {}
+    hd = _hausdorff_all(P["occupancy"], gt_test, P["gt_index"], th, n_points, cache)
+    P["hausdorff"] = hd
+    ms_hd = _hausdorff_all(np.broadcast_to(ms, (len(gt_test),) + ms.shape), gt_test,
+                           np.arange(len(gt_test)), ms_th, n_points, cache)
+    floor = [E.mean_hausdorff(cache[g], E.surface_points(gt_test[g].astype(np.float32), 0.5,
+                                                         n_points, seed=10_000_019 + g))
+             for g in range(len(gt_test))]
+    scale_mm = 1000.0 * float(size_m) if size_m else None
+    return {
         "hausdorff": _nanmean(hd), "hausdorff_empty": int(np.sum(~np.isfinite(hd))),
         "meanshape_hausdorff": _nanmean(ms_hd),
         "hausdorff_definition": "(mean_a min_b |a-b| + mean_b min_a |a-b|) / 2 of "
@@ -409,11 +397,64 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
         "size_m": float(size_m) if size_m else None,
         "hausdorff_mm": _nanmean(hd) * scale_mm if scale_mm else None,
         "meanshape_hausdorff_mm": _nanmean(ms_hd) * scale_mm if scale_mm else None,
-        "device": str(dev),
-        "elapsed_s": round(time.time() - t0, 2),
     }
-    extras = {"test_views": test, "meanshape": meanshape, "el_range": el_range,
-              "distance": distance}
+
+
+def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed) -> dict:
+    """Step 6, the report's first part: what was evaluated, on what."""
+    ckpt, meta, info = sub.ckpt, sub.ckpt["meta"], sub.info
+    cfg = ckpt["config"]
+    return {
+        "format": REPORT_FORMAT,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "run": {"dir": str(sub.run_dir.resolve()), "step": int(ckpt.get("step", 0)),
+                "config_name": cfg.get("name"), "supervision": cfg.get("supervision"),
+                "train_dataset": meta.get("dataset"),
+                "train_dataset_sha256": meta.get("manifest_sha256"),
+                "category": meta.get("category"), "versions": meta.get("versions")},
+        "config": cfg,
+        "dataset": {"path": str(info.path.resolve()), "category": info.category,
+                    "manifest_sha256": info.manifest_sha256, "same_as_training": sub.same_dataset,
+                    "meanshape": sub.meanshape_source},
+        "dataset_sha256": info.manifest_sha256,
+        "category": info.category,
+        "split": split, "val_split": val_split if PV is not None else None,
+        "views_per_instance": int(views_per_instance), "seed": int(seed),
+        "view_selection": "s3d_model.data.choose_views(seed, model id)",
+        "n_instances": len(sub.test.model_ids), "n_views": int(len(P["iou"])),
+        "n_val_instances": len(sub.val.model_ids) if sub.val is not None else 0,
+        "n_val_views": int(len(PV["iou"])) if PV is not None else 0,
+    }
+
+
+def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_instance=2,
+                 seed=0, size_m=None, device="auto", threshold=None,
+                 thresholds=E.DEFAULT_THRESHOLDS, n_points=E.DEFAULT_POINTS, batch_size=64,
+                 log=None):
+    """Evaluate one run; returns (report dict, predictions, val predictions or None, extras).
+
+    The report (``report.json``) holds at least ``iou``, ``iou_threshold``,
+    ``meanshape_iou``, ``pose_median_deg``, ``pose_acc_pi6``, ``hausdorff``,
+    ``n_instances``, ``n_views``, the run's ``config`` and the dataset's
+    manifest sha256 (``dataset.manifest_sha256``).
+    threshold: fix the threshold instead of choosing it on val (recorded
+      as ``iou_threshold_source = "fixed"``).
+    """
+    log = log or (lambda msg: None)
+    t0 = time.time()
+    sub = open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
+                       device, log)
+    P, PV = predictions(sub, batch_size)
+    shape = shape_numbers(sub, P, PV, threshold, thresholds, val_split)
+    pose, el_range = pose_numbers(sub, P, PV, split, val_split)
+    log(f"s3d-eval: {run_dir}: surface distances of {len(P['iou'])} views")
+    surfaces = surface_numbers(sub, P, shape["iou_threshold"], shape["meanshape_iou_threshold"],
+                               n_points, size_m)
+    report = {**report_head(sub, P, PV, split, val_split, views_per_instance, seed),
+              **shape, **pose, **surfaces,
+              "device": str(sub.device), "elapsed_s": round(time.time() - t0, 2)}
+    extras = {"test_views": sub.test, "meanshape": sub.meanshape, "el_range": el_range,
+              "distance": sub.distance}
     return report, P, PV, extras
 
 
@@ -428,7 +469,7 @@ def save_predictions(path, P, threshold):
     arrays["model_id"] = np.asarray(arrays["model_id"], dtype=str)
     arrays["occupancy"] = np.asarray(arrays["occupancy"], dtype=np.float32)
     arrays["threshold"] = np.float64(threshold)
-    atomic_savez(path, **arrays)
+    atomic_write_npz(path, **arrays)
 
 
 def _example_rows(P, views, threshold, n=N_EXAMPLES):
@@ -456,18 +497,18 @@ def _example_rows(P, views, threshold, n=N_EXAMPLES):
 
 
 def write_pictures(out_dir, report, P, extras):
-    from . import viz
+    """The report's PNGs; returns what drew the surfaces (viz.renderer_name)."""
     out_dir = Path(out_dir)
     rows = _example_rows(P, extras["test_views"], report["iou_threshold"])
     title = (f"{report['category']} {report['split']}: input | prediction (threshold "
              f"{report['iou_threshold']:g}) | ground truth; surfaces from the input view "
              "and +90 deg")
-    viz.save_png(viz.prediction_grid(rows, title=title), out_dir / "examples.png")
-    viz.save_png(viz.azimuth_scatter(P["azimuth"], P["azimuth_gt"]),
-                 out_dir / "azimuth_scatter.png")
-    viz.save_png(viz.elevation_histogram(P["elevation"], P["elevation_gt"], extras["el_range"]),
-                 out_dir / "elevation_hist.png")
-    viz.save_png(viz.error_histogram(P["pose_err_deg"]), out_dir / "pose_error_hist.png")
+    atomic_write_png(out_dir / "examples.png", viz.prediction_grid(rows, title=title))
+    atomic_write_png(out_dir / "azimuth_scatter.png",
+                     viz.azimuth_scatter(P["azimuth"], P["azimuth_gt"]))
+    atomic_write_png(out_dir / "elevation_hist.png",
+                     viz.elevation_histogram(P["elevation"], P["elevation_gt"], extras["el_range"]))
+    atomic_write_png(out_dir / "pose_error_hist.png", viz.error_histogram(P["pose_err_deg"]))
     return viz.renderer_name()
 
 
@@ -507,50 +548,39 @@ def _method(r):
            f"step {r['run']['step']})"
 
 
-def tables_markdown(reports):
-    """Tables 1 (shape: IoU, surface distance) and 2 (viewpoint) of the
-    paper's layout: methods as rows, categories as columns, and a mean."""
-    cols = _columns(reports)
+def _value_table(cols, rows_spec, digits=3):
+    """A table of rows_spec [(label, {column key: value})], a Mean column
+    when there are several columns."""
     multi = len(cols) > 1
-    head = "| Method | " + " | ".join(lab for _, lab in cols) + (" | Mean |" if multi else " |")
-    sep = "|---" * (len(cols) + 1 + (1 if multi else 0)) + "|"
-    lines = []
+    out = ["| Method | " + " | ".join(lab for _, lab in cols) + (" | Mean |" if multi else " |"),
+           "|---" * (len(cols) + 1 + (1 if multi else 0)) + "|"]
+    for label, per_col in rows_spec:
+        line = _row(label, cols, {k: _f(v, digits) for k, v in per_col.items()})
+        if multi:
+            line += f" {_f(_mean_of(per_col.values()), digits)} |"
+        out.append(line)
+    return out
+
+
+def _shape_tables(reports, cols, first):
     split = reports[0]["split"]
-
-    def table(rows_spec, digits=3):
-        out = [head, sep]
-        for label, per_col in rows_spec:
-            cells = {k: _f(v, digits) for k, v in per_col.items()}
-            line = _row(label, cols, cells)
-            if multi:
-                line += f" {_f(_mean_of(per_col.values()), digits)} |"
-            out.append(line)
-        return out
-
-    first = {}
-    for r in reports:
-        first.setdefault(r["dataset_sha256"], r)
-    lines.append(f"### Table 1: 3D shape, mean voxel IoU ↑ ({split} split; each threshold "
-                 "chosen on val)")
-    lines.append("")
+    lines = [f"### Table 1: 3D shape, mean voxel IoU ↑ ({split} split; each threshold "
+             "chosen on val)", ""]
     spec = [("Mean shape", {k: r["meanshape_iou"] for k, r in first.items()})]
     spec += [(_method(r), {r["dataset_sha256"]: r["iou"]}) for r in reports]
-    lines += table(spec)
-    lines.append("")
+    lines += _value_table(cols, spec)
     thr = ", ".join(f"{r.get('label')}: {r['iou_threshold']:g}" for r in reports)
     ms_thr = ", ".join(f"{lab}: {first[k]['meanshape_iou_threshold']:g}" for k, lab in cols)
-    lines.append(f"Thresholds ({reports[0]['iou_threshold_source']}): {thr}; mean shape "
-                 f"{ms_thr}.")
-    lines.append("")
+    lines += ["", f"Thresholds ({reports[0]['iou_threshold_source']}): {thr}; mean shape "
+                  f"{ms_thr}.", ""]
     has_mm = all(r.get("hausdorff_mm") is not None for r in reports)
     unit = "mm" if has_mm else "normalised units, longest side = 1"
     key, ms_key = ("hausdorff_mm", "meanshape_hausdorff_mm") if has_mm else \
         ("hausdorff", "meanshape_hausdorff")
-    lines.append(f"### Table 1b: surface distance, symmetric mean Hausdorff ↓ ({unit})")
-    lines.append("")
+    lines += [f"### Table 1b: surface distance, symmetric mean Hausdorff ↓ ({unit})", ""]
     spec = [("Mean shape", {k: r[ms_key] for k, r in first.items()})]
     spec += [(_method(r), {r["dataset_sha256"]: r[key]}) for r in reports]
-    lines += table(spec, 2 if has_mm else 4)
+    lines += _value_table(cols, spec, 2 if has_mm else 4)
     if has_mm:
         sizes = ", ".join(f"{lab}: {first[k]['size_m']:g} m" for k, lab in cols)
         lines.append("")
@@ -558,14 +588,17 @@ def tables_markdown(reports):
                      + ", ".join(f"{r.get('label')}: {_f(r['hausdorff'], 4)}" for r in reports)
                      + ".")
     lines.append("")
+    return lines
 
-    # Table 2: pose, two columns per category
-    head2 = "| Method | " + " | ".join(f"{lab} Med-Err ↓ | {lab} Acc π/6 ↑" for _, lab in cols)
-    head2 += (" | Mean Med-Err | Mean Acc π/6 |" if multi else " |")
-    sep2 = "|---" * (2 * len(cols) + 1 + (2 if multi else 0)) + "|"
-    lines.append(f"### Table 2: viewpoint ({split} split; geodesic error of R, degrees)")
-    lines.append("")
-    lines += [head2, sep2]
+
+def _pose_table(reports, cols, first):
+    """Table 2: pose, two columns per category."""
+    multi = len(cols) > 1
+    head = "| Method | " + " | ".join(f"{lab} Med-Err ↓ | {lab} Acc π/6 ↑" for _, lab in cols)
+    head += (" | Mean Med-Err | Mean Acc π/6 |" if multi else " |")
+    sep = "|---" * (2 * len(cols) + 1 + (2 if multi else 0)) + "|"
+    lines = [f"### Table 2: viewpoint ({reports[0]['split']} split; geodesic error of R, "
+             "degrees)", "", head, sep]
 
     def pose_row(label, per_col):
         cells = []
@@ -589,6 +622,16 @@ def tables_markdown(reports):
                                                                  r["pose_acc_pi6"])}))
     lines.append("")
     return lines
+
+
+def tables_markdown(reports):
+    """Tables 1 (shape: IoU, surface distance) and 2 (viewpoint) of the
+    paper's layout: methods as rows, categories as columns, and a mean."""
+    cols = _columns(reports)
+    first = {}
+    for r in reports:
+        first.setdefault(r["dataset_sha256"], r)
+    return _shape_tables(reports, cols, first) + _pose_table(reports, cols, first)
 
 
 def details_markdown(r):
@@ -682,21 +725,6 @@ def _pair(values, n, what):
     return values
 
 
-def _commit(stage: Path, out_dir: Path):
-    """Move the staged files into ``out_dir`` (merging sub-directories)."""
-    if not out_dir.exists():
-        os.rename(stage, out_dir)
-        return
-    for entry in sorted(stage.iterdir()):
-        target = out_dir / entry.name
-        if entry.is_dir() and target.is_dir():
-            _commit(entry, target)
-        else:
-            if target.is_dir():
-                shutil.rmtree(target)
-            os.replace(entry, target)
-
-
 def _write_all(stage, results, single, split, pictures):
     for report, P, PV, extras in results:
         d = stage if single else stage / report["label"]
@@ -767,18 +795,7 @@ def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val"
         report["label"] = label
         results.append((report, P, PV, extras))
     single = len(results) == 1
-    # Everything goes to a hidden staging directory first and is moved into
-    # REPORT_DIR at the end: an interrupted evaluation leaves no mix of old
-    # and new files.
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    stage = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
-    if stage.exists():
-        shutil.rmtree(stage)
-    try:
+    # An interrupted evaluation leaves no mix of old and new files in REPORT_DIR.
+    with staged_dir(out_dir) as stage:
         _write_all(stage, results, single, split, pictures)
-        _commit(stage, out_dir)
-    finally:
-        if stage.exists():
-            shutil.rmtree(stage, ignore_errors=True)
-    reports = [r for r, *_ in results]
-    return reports
+    return [r for r, *_ in results]

@@ -1,82 +1,297 @@
-"""Metrics of shape and viewpoint (torch, batched)."""
+"""Metrics of shape and viewpoint: one definition each, for the evaluation
+protocol (``s3d-eval``) and the validation during training alike.
+
+Every function takes numpy arrays, or torch tensors: the validation's fast
+path, which stays on the training device and keeps the network's float32;
+the two give the same numbers up to rounding.  Where the arithmetic differs
+between the two (the trace of R_pred R_gt^T), the torch form is the one the
+training log has always used, so logged runs stay comparable.  The one
+difference beyond rounding: :func:`median` of an even number of values is
+numpy's mean of the two middle ones for arrays, torch's lower one for
+tensors (the training log's, again).
+
+The protocol (Mees et al., IROS 2019, and issue 8):
+
+- Shape: mean voxel IoU of ``occupancy > threshold`` against the
+  ground-truth voxels.  The threshold is chosen on the **val** split (a
+  sweep over :data:`DEFAULT_THRESHOLDS`, best mean IoU) and then applied
+  unchanged to the test split: :func:`threshold_on_val`.  Never choose it
+  on the split that is reported.  The validation during training sweeps the
+  coarser :data:`VALIDATION_THRESHOLDS`.
+- Pose: geodesic distance ``arccos((trace(R_pred^T R_gt) - 1) / 2)`` in
+  degrees (:func:`rotation_error_deg`), summarised as the median (Med-Err)
+  and the share under 30 deg (Acc pi/6) by :func:`pose_summary`.
+- Surfaces: the paper's symmetric Hausdorff distance, which is a *mean*
+  distance: each direction is the mean distance from the points of one cloud
+  to the nearest point of the other, and the two directions are averaged
+  (:func:`mean_hausdorff`).  The clouds are sampled uniformly by area from
+  the marching-cubes surfaces of the grids (:func:`surface_points`), in the
+  units of the normalised object (longest side 1); multiply by the object's
+  size in metres times 1000 for millimetres.
+"""
 
 from __future__ import annotations
 
 import math
+import sys
 
-import torch
+import numpy as np
+from scipy.spatial import cKDTree
 
+from s3d_data.cameras import rotation_from_angles
+from s3d_data.meanshape import occupancy_surface
+
+DEFAULT_THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(1, 20))
+"""Thresholds of the protocol's sweep: 0.05, 0.10, ..., 0.95."""
+
+VALIDATION_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+"""The validation's sweep during training: seven thresholds (each one more
+pass over the val grids every ``val_every`` steps), enough to see where the
+protocol's choice will fall."""
+
+ACC_DEG = 30.0
+"""The angle of Acc pi/6."""
+
+DEFAULT_POINTS = 8192
+"""Points per surface: two independent samplings of one surface are then
+about 0.007 apart (0.2 cells of a 32^3 grid), the sampling floor."""
+
+
+def _xp(x):
+    """numpy, or torch for a tensor (already loaded then: never load it here)."""
+    return sys.modules["torch"] if type(x).__module__.startswith("torch") else np
+
+
+def _f64(x):
+    return x.double() if _xp(x) is not np else np.asarray(x, np.float64)
+
+
+def median(x) -> float:
+    """The median of the values of ``x``: numpy's for arrays (the mean of
+    the two middle values of an even count), torch's for tensors (the lower
+    of the two)."""
+    return float(x.median()) if _xp(x) is not np else float(np.median(x))
+
+
+# --------------------------------------------------------------------------- shape
 
 def soft_iou(a, b):
-    """Soft IoU ``sum(min) / sum(max)`` per item of (B, ...) tensors in [0, 1]
-    (1 where both are empty).  Returns (B,)."""
-    a, b = a.flatten(1).float(), b.flatten(1).float()
-    inter = torch.minimum(a, b).sum(1)
-    union = torch.maximum(a, b).sum(1)
-    return torch.where(union > 0, inter / union.clamp_min(1e-12), torch.ones_like(union))
+    """Soft IoU ``sum(min) / sum(max)`` per item of (B, ...) values in
+    [0, 1] (1 where both are empty).  Returns (B,)."""
+    xp = _xp(a)
+    a, b = a.reshape(len(a), -1), b.reshape(len(b), -1)
+    if xp is not np:
+        a, b = a.float(), b.float()
+    inter = xp.minimum(a, b).sum(1)
+    union = xp.maximum(a, b).sum(1)
+    return xp.where(union > 0, inter / union.clip(min=1e-12), 1.0)
 
 
 def voxel_iou(pred, target, threshold=0.5):
-    """IoU of ``pred > threshold`` against boolean ``target``, per item (B,)."""
-    p = pred.flatten(1) > threshold
-    t = target.flatten(1).bool()
-    inter = (p & t).sum(1).float()
-    union = (p | t).sum(1).float()
-    return torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union))
+    """IoU of ``pred > threshold`` against ``target`` (non-zero = occupied)
+    per item.
+
+    pred: (B, N, N, N) (or (N, N, N)) occupancy; target: the same shape.
+    Returns (B,) (a float for a single grid), float64 for arrays, float32
+    for tensors; 1 where both are empty.
+    """
+    xp = _xp(pred)
+    single = pred.ndim == 3
+    p = (pred > threshold).reshape(1 if single else len(pred), -1)
+    t = (target != 0).reshape(p.shape)
+    inter, union = (p & t).sum(1), (p | t).sum(1)
+    iou = xp.where(union > 0, inter / union.clip(min=1), 1.0)
+    return float(iou[0]) if single else iou
 
 
-def iou_sweep(pred, target, thresholds=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)):
+def iou_sweep(pred, target, thresholds=DEFAULT_THRESHOLDS):
     """Mean voxel IoU at each threshold: dict threshold -> mean IoU."""
     return {float(th): float(voxel_iou(pred, target, th).mean()) for th in thresholds}
 
 
-def rotation_error_deg(R_pred, R_true):
-    """Geodesic angle between rotations (B, 3, 3) -> (B,) degrees in [0, 180]."""
-    rel = R_pred.double() @ R_true.double().transpose(-1, -2)
-    tr = rel.diagonal(dim1=-2, dim2=-1).sum(-1)
-    cos = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0)
-    return torch.rad2deg(torch.arccos(cos)).to(R_pred.dtype)
+def best_threshold(sweep):
+    """(threshold, IoU) of the best entry of an :func:`iou_sweep` dict; ties
+    go to the threshold nearest 0.5 (then the lower one)."""
+    if not sweep:
+        raise ValueError("best_threshold: no thresholds")
+    best = max(sweep.values())
+    tied = [float(th) for th, v in sweep.items() if v >= best - 1e-12]
+    th = min(tied, key=lambda t: (abs(t - 0.5), t))
+    return th, float(sweep[th])
 
 
-def azimuth_error_deg(az_pred, az_true):
+def choose_threshold(pred, target, thresholds=DEFAULT_THRESHOLDS):
+    """The threshold with the best mean IoU of ``pred`` against ``target``
+    (:func:`best_threshold`).  Returns (threshold, sweep)."""
+    sweep = iou_sweep(pred, target, thresholds)
+    return best_threshold(sweep)[0], sweep
+
+
+def threshold_on_val(val_pred, val_target, test_pred, test_target,
+                     thresholds=DEFAULT_THRESHOLDS):
+    """The protocol: choose the threshold on val, apply it unchanged to test.
+
+    Returns dict ``threshold``, ``val_sweep`` (threshold -> mean val IoU),
+    ``val_iou`` (at the threshold), ``test_iou`` (mean) and
+    ``test_per_item`` ((B,) IoUs of the test items).
+    """
+    th, sweep = choose_threshold(val_pred, val_target, thresholds)
+    per = voxel_iou(test_pred, test_target, th)
+    return {"threshold": th, "val_sweep": sweep, "val_iou": sweep[th],
+            "test_iou": float(np.mean(per)), "test_per_item": per}
+
+
+# --------------------------------------------------------------------------- pose
+
+def rotation_error_deg(R_pred, R_gt):
+    """Geodesic angle ``arccos((trace(R_pred^T R_gt) - 1) / 2)`` in degrees.
+
+    R_pred, R_gt: (..., 3, 3).  Returns (...,) in [0, 180]: float64 for
+    arrays (a float for single matrices), R_pred's dtype for tensors.
+    """
+    xp = _xp(R_pred)
+    if xp is np:
+        tr = np.einsum("...ij,...ij->...", _f64(R_pred), _f64(R_gt))  # trace(A^T B)
+    else:
+        rel = R_pred.double() @ R_gt.double().transpose(-1, -2)
+        tr = rel.diagonal(dim1=-2, dim2=-1).sum(-1)
+    err = xp.rad2deg(xp.arccos(((tr - 1.0) / 2.0).clip(-1.0, 1.0)))
+    if xp is not np:
+        return err.to(R_pred.dtype)
+    return float(err) if np.ndim(err) == 0 else err
+
+
+def azimuth_error_deg(az_pred, az_gt):
     """Absolute azimuth difference on the circle, degrees in [0, 180]."""
-    d = torch.remainder(az_pred - az_true, 360.0)
-    return torch.minimum(d, 360.0 - d)
+    xp = _xp(az_pred)
+    if xp is np:
+        az_pred, az_gt = _f64(az_pred), _f64(az_gt)
+    d = xp.remainder(az_pred - az_gt, 360.0)
+    return xp.minimum(d, 360.0 - d)
 
 
 def pose_summary(err_deg):
-    """Median error and the share below 30 deg (Acc pi/6) of (B,) errors."""
-    err = err_deg.double()
-    return {"median_deg": float(err.median()), "acc_pi6": float((err < 30.0).double().mean())}
+    """Med-Err (:func:`median`), Acc pi/6 (share of errors < 30 deg) and the
+    mean of (N,) errors; NaN for none."""
+    err = _f64(err_deg).reshape(-1)
+    if len(err) == 0:
+        return {"median_deg": math.nan, "acc_pi6": math.nan, "mean_deg": math.nan}
+    return {"median_deg": median(err), "acc_pi6": float((err < ACC_DEG).sum()) / len(err),
+            "mean_deg": float(err.mean())}
+
+
+def pose_failures(err_deg, az_pred, az_gt, tol=ACC_DEG):
+    """How the wrong poses are wrong, as shares of all views: ``wrong``
+    (geodesic error >= tol), ``mirror`` (wrong, and the azimuth within tol of
+    the mirror -az of the truth: the left/right ambiguity of near-symmetric
+    silhouettes) and ``flip`` (wrong, not mirror, azimuth within tol of
+    az + 180: front/back).  NaN for no views."""
+    err = _f64(err_deg).reshape(-1)
+    n = len(err)
+    if n == 0:
+        return {"wrong": math.nan, "mirror": math.nan, "flip": math.nan}
+    az_pred, az_gt = _f64(az_pred).reshape(-1), _f64(az_gt).reshape(-1)
+    wrong = err >= tol
+    mirror = azimuth_error_deg(az_pred, -az_gt) < tol
+    flip = azimuth_error_deg(az_pred, az_gt + 180.0) < tol
+    return {"wrong": float(wrong.sum()) / n, "mirror": float((wrong & mirror).sum()) / n,
+            "flip": float((wrong & flip & ~mirror).sum()) / n}
 
 
 def circular_spread_deg(az_deg):
     """Circular standard deviation of azimuths, degrees: 0 for identical
     angles, 26 for a uniform spread over 90 deg, and at most 213 (the mean
     resultant length is clipped at 1e-3; evenly spread angles reach it)."""
-    a = torch.deg2rad(az_deg.double())
-    r = torch.sqrt(torch.cos(a).mean() ** 2 + torch.sin(a).mean() ** 2).clamp(1e-3, 1.0)
-    return float(math.degrees(math.sqrt(max(0.0, -2.0 * math.log(float(r))))))
+    xp = _xp(az_deg)
+    a = xp.deg2rad(_f64(az_deg))
+    r = float(xp.sqrt(xp.cos(a).mean() ** 2 + xp.sin(a).mean() ** 2).clip(1e-3, 1.0))
+    return float(math.degrees(math.sqrt(max(0.0, -2.0 * math.log(r)))))
 
 
-def best_threshold(sweep):
-    """(threshold, IoU) of the best entry of an :func:`iou_sweep` dict (the
-    lowest threshold among ties)."""
-    th = max(sorted(sweep), key=lambda k: sweep[k])
-    return float(th), float(sweep[th])
+def rotations(azimuth_deg, elevation_deg):
+    """R (..., 3, 3) of views (az, el) (CONVENTIONS, "Camera")."""
+    return rotation_from_angles(azimuth_deg, elevation_deg)
 
 
-def pose_failures(err_deg, az_pred, az_true, tol=30.0):
-    """How the wrong poses are wrong: of all views, the share with a geodesic
-    error of ``tol`` or more (``pose_wrong_frac``), and among all views the
-    share of those whose azimuth is within ``tol`` of the mirror -az of the
-    truth (``pose_mirror_frac``; the left/right ambiguity of a silhouette
-    symmetric about the image's vertical plane) or of az + 180
-    (``pose_flip_frac``; front/back)."""
-    wrong = err_deg.double() >= tol
-    mirror = azimuth_error_deg(az_pred.double(), -az_true.double()) < tol
-    flip = azimuth_error_deg(az_pred.double(), az_true.double() + 180.0) < tol
-    n = max(1, wrong.numel())
-    return {"pose_wrong_frac": float(wrong.sum()) / n,
-            "pose_mirror_frac": float((wrong & mirror).sum()) / n,
-            "pose_flip_frac": float((wrong & flip & ~mirror).sum()) / n}
+def best_constant_pose(R_val, elevation_range, az_step=15.0, n_el=5):
+    """The single pose (az, el) with the lowest median error on ``R_val``
+    (N, 3, 3), searched on a grid over the azimuths and ``elevation_range``
+    (lo, hi) degrees: the pose floor, chosen on val like the threshold.
+    Returns (azimuth_deg, elevation_deg)."""
+    R_val = np.asarray(R_val, dtype=np.float64)
+    lo, hi = float(elevation_range[0]), float(elevation_range[1])
+    best = None
+    for az in np.arange(0.0, 360.0, az_step):
+        for el in np.linspace(lo, hi, n_el):
+            med = float(np.median(rotation_error_deg(rotations(az, el)[None], R_val)))
+            if best is None or med < best[0] - 1e-12:
+                best = (med, float(az), float(el))
+    return best[1], best[2]
+
+
+# --------------------------------------------------------------------------- surfaces
+
+def surface_mesh(grid, level=0.5):
+    """Marching-cubes surface of an occupancy grid at ``level``, in the
+    object frame (cell centres as CONVENTIONS).  Returns (vertices (V, 3),
+    faces (F, 3)); empty when no cell reaches ``level`` or all do."""
+    return occupancy_surface(np.asarray(grid, dtype=np.float32), level=level)
+
+
+def sample_surface(vertices, faces, n=DEFAULT_POINTS, seed=0):
+    """``n`` points drawn uniformly by area from a triangle mesh (seeded).
+    Returns (n, 3) float64, or (0, 3) for a mesh without area."""
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    if len(F) == 0:
+        return np.zeros((0, 3))
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    total = area.sum()
+    if not np.isfinite(total) or total <= 0:
+        return np.zeros((0, 3))
+    rng = np.random.default_rng(seed)
+    tri = rng.choice(len(F), size=n, p=area / total)
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    return a[tri] + u[:, None] * (b[tri] - a[tri]) + v[:, None] * (c[tri] - a[tri])
+
+
+def surface_points(grid, level=0.5, n=DEFAULT_POINTS, seed=0):
+    """Point cloud of the marching-cubes surface of ``grid`` at ``level``
+    (normalised object units).  (0, 3) when the surface is empty."""
+    return sample_surface(*surface_mesh(grid, level), n=n, seed=seed)
+
+
+def directed_mean_distance(a, b):
+    """Mean over the points of ``a`` (P, 3) of the distance to the nearest
+    point of ``b`` (Q, 3)."""
+    a, b = np.asarray(a, np.float64).reshape(-1, 3), np.asarray(b, np.float64).reshape(-1, 3)
+    if len(a) == 0:
+        return 0.0
+    if len(b) == 0:
+        return math.inf
+    d, _ = cKDTree(b).query(a, k=1)
+    return float(np.mean(d))
+
+
+def mean_hausdorff(a, b):
+    """The paper's symmetric Hausdorff distance between point clouds:
+    ``(mean_a min_b |a - b| + mean_b min_a |a - b|) / 2``.
+
+    0 for two empty clouds, NaN when exactly one is empty (no surface to
+    compare; counted separately by the report)."""
+    a, b = np.asarray(a, np.float64).reshape(-1, 3), np.asarray(b, np.float64).reshape(-1, 3)
+    if len(a) == 0 and len(b) == 0:
+        return 0.0
+    if len(a) == 0 or len(b) == 0:
+        return math.nan
+    return 0.5 * (directed_mean_distance(a, b) + directed_mean_distance(b, a))
+
+
+def grid_hausdorff(pred, target, threshold=0.5, n=DEFAULT_POINTS, seed=0):
+    """:func:`mean_hausdorff` between the surfaces of ``pred`` at
+    ``threshold`` and of ``target`` (bool voxels) at 0.5."""
+    return mean_hausdorff(surface_points(pred, threshold, n, seed),
+                          surface_points(np.asarray(target, np.float32), 0.5, n, seed + 1))

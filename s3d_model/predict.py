@@ -28,16 +28,22 @@ temporary name and renamed, so it is either complete or absent.
 
 from __future__ import annotations
 
+import io
 import json
 import math
-import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
 
-from . import evalmetrics as E
+from s3d_data.files import atomic_write_bytes, png_bytes, staged_dir
+
+from . import metrics as E
+from . import viz
+from .evaluate import EvalError, choose_hypotheses, device_of, load_run
+from .projection import extrinsics, intrinsics, project_silhouette
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 MASK_MARKS = (".mask", "_mask", "-mask")
@@ -96,8 +102,6 @@ def expected_fill(model, K, distance, level=0.3):
     """How much of the image side the run's mean shape fills in a rendered
     view: the median over 12 azimuths (elevation mid-range) of the longest
     side of the silhouette's bounding box, over the image side."""
-    import torch
-    from .projection import extrinsics, project_silhouette
     ms = (model.meanshape.detach().cpu().float() > level).float()
     if not ms.any():
         return 0.58
@@ -118,10 +122,8 @@ def expected_fill(model, K, distance, level=0.3):
 
 
 def load_predictor(run_dir, device="auto", threshold=None, fill=None) -> Predictor:
-    from .evaluate import EvalError, load_run, resolve_device
-    from .projection import intrinsics
     try:
-        dev = resolve_device(device)
+        dev = device_of(device)
         ckpt, model = load_run(run_dir, dev)
     except EvalError as e:
         raise PredictError(str(e)) from None
@@ -144,49 +146,51 @@ def load_predictor(run_dir, device="auto", threshold=None, fill=None) -> Predict
 
 # --------------------------------------------------------------------------- input
 
-def read_image(path):
-    """(rgb (H, W, 3) uint8, alpha (H, W) float32 in [0, 1] or None)."""
-    from PIL import Image, UnidentifiedImageError
+def _read(path, what, convert):
+    """``convert`` (PIL image -> arrays) of the image file ``path``;
+    :class:`PredictError` naming ``what`` for a missing or unreadable file."""
     path = Path(path)
     if not path.is_file():
-        raise PredictError(f"{path}: no such image file")
+        raise PredictError(f"{path}: no such {what} file")
     try:
         with Image.open(path) as im:
             im.load()
-            has_alpha = im.mode in ("RGBA", "LA", "PA") or (
-                im.mode == "P" and "transparency" in im.info)
-            rgba = im.convert("RGBA") if has_alpha else None
-            rgb = np.asarray(im.convert("RGB"), dtype=np.uint8)
+            return convert(im)
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
-        raise PredictError(f"{path}: cannot read the image ({e})") from None
-    if rgb.shape[0] < 2 or rgb.shape[1] < 2:
-        raise PredictError(f"{path}: the image is only {rgb.shape[1]}x{rgb.shape[0]} pixels")
+        raise PredictError(f"{path}: cannot read the {what} ({e})") from None
+
+
+def _rgb_and_alpha(im):
+    has_alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
+    rgb = np.asarray(im.convert("RGB"), dtype=np.uint8)
     alpha = None
-    if rgba is not None:
-        a = np.asarray(rgba, dtype=np.uint8)[..., 3]
+    if has_alpha:
+        a = np.asarray(im.convert("RGBA"), dtype=np.uint8)[..., 3]
         if a.min() < 255:
             alpha = a.astype(np.float32) / 255.0
     return rgb, alpha
 
 
+def read_image(path):
+    """(rgb (H, W, 3) uint8, alpha (H, W) float32 in [0, 1] or None)."""
+    rgb, alpha = _read(path, "image", _rgb_and_alpha)
+    if rgb.shape[0] < 2 or rgb.shape[1] < 2:
+        raise PredictError(f"{path}: the image is only {rgb.shape[1]}x{rgb.shape[0]} pixels")
+    return rgb, alpha
+
+
+def _mask_values(im):
+    if im.mode in ("RGBA", "LA") and np.asarray(im.getchannel("A")).min() < 255:
+        return np.asarray(im.getchannel("A"), dtype=np.float32) / 255.0
+    if im.mode in ("I", "I;16", "F"):
+        m = np.asarray(im, dtype=np.float32)
+        return m / max(float(m.max()), 1.0) if m.max() > 1 else m
+    return np.asarray(im.convert("L"), dtype=np.float32) / 255.0
+
+
 def read_mask(path, shape):
     """Mask (H, W) float32 in [0, 1] of an image of ``shape`` (H, W)."""
-    from PIL import Image, UnidentifiedImageError
-    path = Path(path)
-    if not path.is_file():
-        raise PredictError(f"{path}: no such mask file")
-    try:
-        with Image.open(path) as im:
-            im.load()
-            if im.mode in ("RGBA", "LA") and np.asarray(im.getchannel("A")).min() < 255:
-                m = np.asarray(im.getchannel("A"), dtype=np.float32) / 255.0
-            elif im.mode in ("I", "I;16", "F"):
-                m = np.asarray(im, dtype=np.float32)
-                m = m / max(float(m.max()), 1.0) if m.max() > 1 else m
-            else:
-                m = np.asarray(im.convert("L"), dtype=np.float32) / 255.0
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
-        raise PredictError(f"{path}: cannot read the mask ({e})") from None
+    m = _read(path, "mask", _mask_values)
     if m.shape != tuple(shape):
         raise PredictError(f"{path}: the mask is {m.shape[1]}x{m.shape[0]} but the image is "
                            f"{shape[1]}x{shape[0]}; they must be the same size")
@@ -196,7 +200,6 @@ def read_mask(path, shape):
 
 
 def _resize(img, size):
-    from PIL import Image
     if img.dtype != np.uint8:  # a mask in [0, 1]
         im = Image.fromarray(img.astype(np.float32), mode="F")
         method = Image.BOX if im.width >= size else Image.BILINEAR
@@ -309,8 +312,6 @@ def run_network(predictor: Predictor, net_rgb, net_mask=None):
     """Predictions for inputs (B, S, S, 3) uint8 (and their masks (B, S, S),
     which let a run with ``pose_select = "silhouette"`` choose the pose by
     re-projection): list of dicts."""
-    import torch
-    from .evaluate import choose_hypotheses
     model = predictor.model
     dev = predictor.device
     x = torch.from_numpy(np.array(net_rgb, dtype=np.uint8)).to(dev)
@@ -363,7 +364,6 @@ def ply_text(vertices, faces=None, comment="s3d-predict"):
 
 
 def preview_image(orig_rgb, net_rgb, result, predictor, surface, title):
-    from . import viz
     tile = 128
     K = predictor.K.copy()
     K[:2] *= tile / predictor.image_size
@@ -371,7 +371,6 @@ def preview_image(orig_rgb, net_rgb, result, predictor, surface, title):
     az, el = result["azimuth"], result["elevation"]
     Rs = np.stack([result["R"], E.rotations(az + 90.0, el), E.rotations(az + 180.0, el)])
     imgs = viz.render_surfaces([surface] * 3, K, Rs, t, tile)
-    from PIL import Image
     im = Image.fromarray(orig_rgb)
     k = tile / max(im.width, im.height)
     im = im.resize((max(1, round(im.width * k)), max(1, round(im.height * k))),
@@ -386,37 +385,19 @@ def preview_image(orig_rgb, net_rgb, result, predictor, surface, title):
 
 
 def _write_dir(out_dir: Path, files: dict):
-    """Write ``files`` {name: bytes} into ``out_dir`` all or nothing: into a
-    hidden temporary directory beside it, then renamed (or, when out_dir
-    exists, each file renamed into it)."""
+    """Write ``files`` {name: bytes} into ``out_dir`` all or nothing (a
+    staged folder beside it, moved into place when complete)."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise PredictError(f"{out_dir}: exists and is not a directory")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
+    with staged_dir(out_dir) as stage:
         for name, data in files.items():
-            with open(tmp / name, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-        if not out_dir.exists():
-            os.rename(tmp, out_dir)
-        else:
-            for name in files:
-                os.replace(tmp / name, out_dir / name)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+            atomic_write_bytes(stage / name, data)
 
 
 def outputs_of(result, predictor: Predictor, net_rgb, orig_rgb, info, size_m=None,
                n_points=DEFAULT_POINTS, seed=0, preview=True):
     """{file name: bytes} of one prediction (see the module docstring)."""
-    import io
     th = predictor.threshold
     verts, faces = E.surface_mesh(result["occupancy"], th)
     scale = float(size_m) if size_m else 1.0
@@ -446,13 +427,10 @@ def outputs_of(result, predictor: Predictor, net_rgb, orig_rgb, info, size_m=Non
         "pose.json": (json.dumps(pose, indent=1) + "\n").encode(),
     }
     if preview:
-        from . import viz  # noqa: F401
         title = (f"{Path(info['image']).name}: az {result['azimuth']:.1f} deg, el "
                  f"{result['elevation']:.1f} deg; surface at {th:g}")
         img = preview_image(orig_rgb, net_rgb, result, predictor, (verts, faces), title)
-        pb = io.BytesIO()
-        img.save(pb, format="PNG")
-        files["preview.png"] = pb.getvalue()
+        files["preview.png"] = png_bytes(img)
     return files, pose
 
 

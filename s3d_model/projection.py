@@ -67,6 +67,14 @@ def extrinsics(azimuth_deg, elevation_deg, distance):
     return R, t
 
 
+def camera_translation(n, distance, device=None, dtype=torch.float32):
+    """t (n, 3) = (0, 0, ``distance``): every camera of CONVENTIONS looks at
+    the origin from that distance, so its translation is the same."""
+    t = torch.zeros(n, 3, dtype=dtype, device=device)
+    t[:, 2] = distance
+    return t
+
+
 def intrinsics(image_size, fov_deg, dtype=torch.float32, device=None):
     """K (3, 3) of a square image of ``image_size`` pixels whose full field of
     view is ``fov_deg``; as :func:`s3d_data.cameras.intrinsics`."""

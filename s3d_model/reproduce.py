@@ -22,16 +22,22 @@ redone at the end of every command, over every finished run in OUT.
 
 from __future__ import annotations
 
+import fcntl
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from s3d_data.files import atomic_write_bytes, atomic_write_text
+import numpy as np
 
-from .config import TrainConfig, config_from_dict, load_config
+import s3d_data
+from s3d_data.files import atomic_write_bytes, atomic_write_text, machine_line
+
+from .config import ConfigError, TrainConfig, load_config
+from .evaluate import evaluate
+from .run import CHECKPOINT, SUMMARY
+from .trainer import train
 
 
 class ReproduceError(ValueError):
@@ -80,11 +86,11 @@ def method_config(base: TrainConfig, method: str) -> TrainConfig:
     """``base`` with the overrides of ``method`` (a :data:`METHODS` key)."""
     if method not in METHODS:
         raise ReproduceError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    data = base.to_dict()
-    for k, v in METHODS[method].overrides.items():
-        data[k] = {**data[k], **v} if isinstance(v, dict) else v
-    data["name"] = base.name if method == "selfsup" else f"{base.name}-{method}"
-    return config_from_dict(data, origin=f"method {method} of config {base.name}")
+    name = base.name if method == "selfsup" else f"{base.name}-{method}"
+    try:
+        return base.replace(name=name, **METHODS[method].overrides)
+    except ConfigError as e:
+        raise ConfigError(f"method {method} of config {base.name}: {e}") from None
 
 
 def protocol_configs(base: TrainConfig, methods, steps=None) -> dict:
@@ -105,7 +111,6 @@ class _Times:
         self.path = path
 
     def add(self, key: str, seconds: float):
-        import fcntl
         # Several commands may fill one OUT side by side: one writer at a time.
         with open(self.path.with_name(".times.lock"), "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
@@ -120,25 +125,78 @@ class _Times:
 def _status(run_dir: Path):
     """(status, step) of a run from its summary.json, or (None, None)."""
     try:
-        s = json.loads((run_dir / "summary.json").read_text())
+        s = json.loads((run_dir / SUMMARY).read_text())
     except (OSError, ValueError):
         return None, None
     return s.get("status"), s.get("step")
 
 
-def machine() -> str:
-    """One line naming this machine: CPU model and cores, or the CUDA device."""
-    from s3d_data.files import cpu_model
-    cpu = cpu_model()
-    text = f"{cpu}, {os.cpu_count()} cores"
+def _spec_paths(categories, specs) -> dict:
+    """{category: its render spec SPECS/<category>.toml}; ReproduceError for a missing one."""
+    out = {}
+    for c in categories:
+        p = Path(specs) / f"{c}.toml"
+        if not p.is_file():
+            have = sorted(q.stem for q in Path(specs).glob("*.toml")) if Path(specs).is_dir() else []
+            raise ReproduceError(f"{p}: no render spec for category {c!r}"
+                                 + (f"; {specs} has {', '.join(have)}" if have else
+                                    "; run from the repository root or give --specs DIR"))
+        out[c] = p
+    return out
+
+
+def _dataset(out: Path, category: str, spec_path: Path, limit, times: _Times, log, **render):
+    """OUT/data/<category> rendered (or resumed, or found complete), and its
+    mean shape's picture beside it in OUT/meanshape/."""
+    spec = s3d_data.resolve_spec(s3d_data.load_spec(spec_path), limit=limit)
+    data_dir = out / "data" / category
+    log(f"s3d-reproduce: [{category}] dataset: {spec.source.count} models -> {data_dir}")
+    t = time.time()
     try:
-        import torch
-        text += f", torch {torch.__version__}"
-        if torch.cuda.is_available():
-            text += f", GPU {torch.cuda.get_device_name(0)}"
-    except ImportError:
-        pass
-    return text
+        summary = s3d_data.render_dataset(spec, out / "data", announce=log, **render)
+    except s3d_data.DatasetError as e:
+        if "another spec" not in str(e):
+            raise
+        raise ReproduceError(
+            f"{data_dir} was made from another spec or --limit than {spec_path} with "
+            f"--limit {limit or 'none'}; run with the settings it was made with, choose "
+            "another --out, or remove that folder to render it anew") from None
+    times.add(f"{category}/render", time.time() - t)
+    if summary.rejected:
+        log(f"s3d-reproduce: [{category}] {len(summary.rejected)} model(s) rejected (listed in "
+            f"{data_dir / 'manifest.json'}); going on with the rest")
+    # The picture goes beside, not into, the dataset: rewriting its manifest
+    # would make every run trained on it refuse to resume.
+    picture = out / "meanshape" / f"{category}.png"
+    if not picture.is_file():
+        t = time.time()
+        pictured = s3d_data.meanshape_surface(np.load(data_dir / "meanshape.npy"),
+                                              backend=render["backend"])
+        if pictured is not None:
+            atomic_write_bytes(picture.with_suffix(".obj"), pictured[1])
+            atomic_write_bytes(picture, pictured[2])
+        times.add(f"{category}/meanshape", time.time() - t)
+    return data_dir
+
+
+def _train(out: Path, category: str, method: str, cfg: TrainConfig, data_dir: Path,
+           times: _Times, log, **kw):
+    """OUT/runs/<category>-<method> trained to the end (resumed where it stopped)."""
+    run_dir = out / "runs" / f"{category}-{method}"
+    if _status(run_dir) == ("finished", cfg.steps):
+        log(f"s3d-reproduce: [{category}] {method}: finished ({run_dir})")
+        return
+    resume = (run_dir / CHECKPOINT).is_file()
+    log(f"s3d-reproduce: [{category}] {method}: {'resuming' if resume else 'training'} "
+        f"{cfg.name} for {cfg.steps} steps -> {run_dir}")
+    t = time.time()
+    # On resume the checkpoint's config rules; steps may extend it.
+    result = train(data_dir, run_dir, cfg, steps=cfg.steps if resume else None, resume=resume,
+                   log=log, **kw)
+    times.add(f"{category}/{method}/train", time.time() - t)
+    if result["status"] != "finished":
+        raise ReproduceError(f"{run_dir}: training {result['status']} at step "
+                             f"{result['step']}; run the same command again to resume")
 
 
 def reproduce(out, categories=("mug", "chair", "airplane"), *, config="cpu",
@@ -151,23 +209,14 @@ def reproduce(out, categories=("mug", "chair", "airplane"), *, config="cpu",
     config: base training config (preset or TOML); each method derives from it.
     methods: :data:`METHODS` keys.  limit: models per dataset (default the
     spec's count).  steps: total training steps of every run, the pose-first
-    stage scaled in proportion (cpu's 1000 of 2500 -> 600 of 1500).  views_per_instance: test views per instance of the evaluation.
+    stage scaled in proportion (cpu's 1000 of 2500 -> 600 of 1500).
+    views_per_instance: test views per instance of the evaluation.
     evaluate_runs: False stops after training (several commands filling one
     OUT side by side; the last one evaluates).
     Returns {"results": path of results.md, "eval": eval dir, "pictures":
     [folders of each run's PNGs], "reports": [...], "markdown": text}, or None
     without evaluation.
     """
-    import numpy as np
-    from s3d_data.dataset import render_dataset
-    from s3d_data.meanshape import meanshape_surface
-    from s3d_data.pipeline import resolve_spec
-    from s3d_data.shards import DatasetError
-    from s3d_data.specs import load_spec
-
-    from . import trainer
-    from .evaluate import evaluate
-
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out = Path(out)
     base = load_config(config)
@@ -176,70 +225,16 @@ def reproduce(out, categories=("mug", "chair", "airplane"), *, config="cpu",
     for m in methods:
         if m not in METHODS:
             raise ReproduceError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-    spec_paths = {}
-    for c in categories:
-        p = Path(specs) / f"{c}.toml"
-        if not p.is_file():
-            have = sorted(q.stem for q in Path(specs).glob("*.toml")) if Path(specs).is_dir() else []
-            raise ReproduceError(f"{p}: no render spec for category {c!r}"
-                                 + (f"; {specs} has {', '.join(have)}" if have else
-                                    "; run from the repository root or give --specs DIR"))
-        spec_paths[c] = p
+    spec_paths = _spec_paths(categories, specs)
     configs = protocol_configs(base, methods, steps)  # refuse a bad config up front
     (out / "data").mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(exist_ok=True)
     times = _Times(out / "times.json")
-
     for c in categories:
-        spec = resolve_spec(load_spec(spec_paths[c]), limit=limit)
-        data_dir = out / "data" / c
-        log(f"s3d-reproduce: [{c}] dataset: {spec.source.count} models -> {data_dir}")
-        t = time.time()
-        try:
-            summary = render_dataset(spec, out / "data", workers=workers, backend=backend,
-                                     progress=progress, announce=log)
-        except DatasetError as e:
-            if "another spec" not in str(e):
-                raise
-            raise ReproduceError(
-                f"{data_dir} was made from another spec or --limit than {spec_paths[c]} with "
-                f"--limit {limit or 'none'}; run with the settings it was made with, choose "
-                "another --out, or remove that folder to render it anew") from None
-        times.add(f"{c}/render", time.time() - t)
-        if summary.rejected:
-            log(f"s3d-reproduce: [{c}] {len(summary.rejected)} model(s) rejected (listed in "
-                f"{data_dir / 'manifest.json'}); going on with the rest")
-        # The picture goes beside, not into, the dataset: rewriting its manifest
-        # would make every run trained on it refuse to resume.
-        picture = out / "meanshape" / f"{c}.png"
-        if not picture.is_file():
-            t = time.time()
-            pictured = meanshape_surface(np.load(data_dir / "meanshape.npy"), backend=backend)
-            if pictured is not None:
-                picture.parent.mkdir(exist_ok=True)
-                atomic_write_bytes(picture.with_suffix(".obj"), pictured[1])
-                atomic_write_bytes(picture, pictured[2])
-            times.add(f"{c}/meanshape", time.time() - t)
+        data_dir = _dataset(out, c, spec_paths[c], limit, times, log, workers=workers,
+                            backend=backend, progress=progress)
         for m in methods:
-            cfg = configs[m]
-            run_dir = out / "runs" / f"{c}-{m}"
-            target = cfg.steps
-            if _status(run_dir) == ("finished", target):
-                log(f"s3d-reproduce: [{c}] {m}: finished ({run_dir})")
-                continue
-            resume = (run_dir / trainer.CHECKPOINT).is_file()
-            log(f"s3d-reproduce: [{c}] {m}: {'resuming' if resume else 'training'} "
-                f"{cfg.name} for {target} steps -> {run_dir}")
-            t = time.time()
-            # On resume the checkpoint's config rules; steps may extend it.
-            result = trainer.train(data_dir, run_dir, cfg, steps=cfg.steps if resume else None,
-                                   resume=resume,
-                                   device=device, progress=progress, log=log)
-            times.add(f"{c}/{m}/train", time.time() - t)
-            if result["status"] != "finished":
-                raise ReproduceError(f"{run_dir}: training {result['status']} at step "
-                                     f"{result['step']}; run the same command again to resume")
-
+            _train(out, c, m, configs[m], data_dir, times, log, device=device, progress=progress)
     if not evaluate_runs:
         return None
     runs = sorted(p for p in (out / "runs").iterdir() if _status(p)[0] == "finished")
@@ -250,7 +245,7 @@ def reproduce(out, categories=("mug", "chair", "airplane"), *, config="cpu",
     reports = evaluate(runs, [out / "data"], out / "eval", views_per_instance=views_per_instance,
                        device=device, pictures=pictures, log=log)
     times.add("eval", time.time() - t)
-    text = results_markdown(reports, times.get(), machine())
+    text = results_markdown(reports, times.get(), machine_line())
     path = out / "results.md"
     atomic_write_text(path, text)
     # s3d-eval writes one run's files into eval/ itself, several runs' into eval/<run>/.

@@ -5,17 +5,20 @@
   when an offscreen backend works, else with a small painter's-algorithm
   rasteriser in PIL (flat shading), so pictures never need GL.
 - :func:`prediction_grid`: rows of input | prediction | ground truth.
-- :func:`scatter_plot`, :func:`histogram_plot`: plain, legible charts.
+- :func:`azimuth_scatter`, :func:`histogram_plot`: plain, legible charts.
 
-Every PNG is written to a temporary name and renamed (:func:`save_png`).
+They return PIL images or arrays; :func:`s3d_data.files.atomic_write_png`
+writes them.
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+from s3d_data.render import Renderer, choose_backend
 
 PRED_COLOR = (70, 130, 200)
 GT_COLOR = (200, 120, 60)
@@ -25,28 +28,10 @@ _renderer_failed = None   # why GL could not be used (then PIL draws)
 
 
 def font(size=12):
-    from PIL import ImageFont
     try:
         return ImageFont.load_default(size=size)
     except TypeError:  # Pillow < 10.1
         return ImageFont.load_default()
-
-
-def save_png(image, path):
-    """Write a PIL image or (H, W[, 3]) uint8 array atomically."""
-    from PIL import Image
-    path = Path(path)
-    if not isinstance(image, Image.Image):
-        image = Image.fromarray(np.ascontiguousarray(image))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        image.save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 # --------------------------------------------------------------------------- surfaces
@@ -59,7 +44,6 @@ def _gl_renderer(size):
     if _renderer is not None and _renderer.image_size == size:
         return _renderer
     try:
-        from s3d_data.render import Renderer, choose_backend
         backend = choose_backend("auto")
         if _renderer is not None:
             _renderer.close()
@@ -91,7 +75,6 @@ def _shade_colors(vertices, faces, R, color):
 
 
 def _render_pil(vertices, faces, K, R, t, size, color, background=255):
-    from PIL import Image, ImageDraw
     img = Image.new("RGB", (size, size), (background,) * 3)
     if len(faces) == 0:
         return np.asarray(img)
@@ -131,7 +114,7 @@ def render_surfaces(meshes, K, R, t, size=128, colors=None):
             continue
         if gl is not None:
             try:
-                out[i] = _render_gl(gl, verts, faces, K, R[i], t[i], c)
+                out[i] = gl.surface_views(verts, faces, c, K, R[i][None], t[i][None])[0]
                 continue
             except Exception as e:  # a broken context: draw the rest with PIL
                 global _renderer_failed
@@ -141,19 +124,8 @@ def render_surfaces(meshes, K, R, t, size=128, colors=None):
     return out
 
 
-def _render_gl(gl, verts, faces, K, R, t, color):
-    import trimesh
-    from s3d_data.render import downsample
-    mesh = trimesh.Trimesh(np.asarray(verts), np.asarray(faces), process=False)
-    mesh.visual.face_colors = np.tile(np.array([*color, 255], np.uint8), (len(faces), 1))
-    color_hi, depth_hi = gl.render(mesh, np.asarray(K, np.float64), R[None], t[None])
-    rgb, _, _ = downsample(color_hi, depth_hi, gl.supersample)
-    return rgb[0]
-
-
 def upscale(img, size):
     """Nearest-neighbour upscale of an (H, W[, 3]) uint8 image to size x size."""
-    from PIL import Image
     im = Image.fromarray(np.ascontiguousarray(img))
     if im.mode != "RGB":
         im = im.convert("RGB")
@@ -163,7 +135,6 @@ def upscale(img, size):
 def label_grid(tiles, col_labels, row_labels=None, title=None, tile=128):
     """A grid picture: tiles (rows, cols, tile, tile, 3) uint8 with column
     headers, optional per-row labels (left) and a title."""
-    from PIL import Image, ImageDraw
     tiles = np.asarray(tiles)
     rows, cols = tiles.shape[:2]
     f = font(12)
@@ -224,7 +195,6 @@ class Chart:
 
     def __init__(self, xlim, ylim, title="", xlabel="", ylabel="", size=(420, 340),
                  xticks=None, yticks=None):
-        from PIL import Image, ImageDraw
         self.img = Image.new("RGB", size, (255, 255, 255))
         self.d = ImageDraw.Draw(self.img)
         self.f = font(11)
@@ -252,7 +222,6 @@ class Chart:
         self._legend = []
 
     def _vertical_text(self, text, x, ycenter):
-        from PIL import Image, ImageDraw
         if not text:
             return
         w = int(self.d.textlength(text, font=self.f)) + 4

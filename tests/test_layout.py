@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("s3d_data",)  # s3d_model joins with its refactoring
+PACKAGES = ("s3d_data", "s3d_model")
 MAX_LINES = 80
 
 
@@ -107,7 +107,8 @@ def test_imports_inside_functions_say_why():
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 here = lines[node.lineno - 1]
                 j = node.lineno - 2  # a comment above a run of imports covers the run
-                while j >= 0 and lines[j].strip().startswith(("import ", "from ")):
+                while j >= 0 and (not lines[j].strip()
+                                  or lines[j].strip().startswith(("import ", "from "))):
                     j -= 1
                 if "#" not in here and not lines[j].strip().startswith("#"):
                     silent.add(f"{path.relative_to(ROOT)}:{node.lineno}")

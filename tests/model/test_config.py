@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from s3d_model.config import (PRESETS, ConfigError, DataConfig, ModelConfig, TrainConfig,
-                              config_from_dict, load_config, preset, to_toml)
+                              config_from_dict, load_config, preset)
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "s3d_model" / "configs"
 
@@ -43,7 +43,7 @@ def test_every_field_has_a_docstring():
 def test_toml_round_trip_ignores_the_run_table(tmp_path):
     cfg = preset("cpu").replace(seed=7)
     path = tmp_path / "run.toml"
-    path.write_text(to_toml(cfg, {"manifest_sha256": "ab" * 32, "versions": {"torch": "2"}}))
+    path.write_text(cfg.to_toml({"manifest_sha256": "ab" * 32, "versions": {"torch": "2"}}))
     assert load_config(path) == cfg
 
 

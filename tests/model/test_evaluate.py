@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from s3d_model import evalmetrics as E
+from s3d_model import metrics as E
 from s3d_model.cli import eval_main
 
 REPORT_KEYS = {"iou", "iou_threshold", "meanshape_iou", "pose_median_deg", "pose_acc_pi6",

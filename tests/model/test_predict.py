@@ -189,7 +189,7 @@ def test_a_failed_write_leaves_no_partial_directory(smoke_run, views, tmp_path, 
             raise OSError(28, "No space left on device")
         return real(fd)
 
-    monkeypatch.setattr(P.os, "fsync", failing)
+    monkeypatch.setattr(os, "fsync", failing)
     with pytest.raises(OSError):
         P.predict(smoke_run, img, out=tmp_path / "out", device="cpu", preview=False)
     assert not (tmp_path / "out").exists()

@@ -12,7 +12,8 @@ from s3d_model.cli import reproduce_main
 from s3d_model.config import preset
 from s3d_model.reproduce import (METHODS, ReproduceError, method_config, protocol_configs,
                                  reproduce)
-from s3d_model.trainer import load_checkpoint, train
+from s3d_model.run import load_checkpoint
+from s3d_model.trainer import train
 
 from .conftest import N_MUGS, REPO
 

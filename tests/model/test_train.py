@@ -10,8 +10,9 @@ import torch
 from click.testing import CliRunner
 
 from s3d_model.cli import train_main
-from s3d_model.trainer import (History, check_collapse, collapse_judged, load_checkpoint,
-                               model_from_checkpoint, train)
+from s3d_model.run import load_checkpoint, model_from_checkpoint
+from s3d_model.validation import History, check_collapse, collapse_judged
+from s3d_model.trainer import train
 from s3d_model.config import preset
 
 
