@@ -19,7 +19,7 @@ import dataclasses
 import hashlib
 import json
 import math
-from dataclasses import field
+from dataclasses import MISSING, field
 from pathlib import Path
 from typing import Any
 
@@ -33,12 +33,16 @@ class SettingsError(ValueError):
     """Settings that cannot be used; the message says where and why."""
 
 
-def setting(default, lo=None, hi=None, choices=None, length=None):
+def setting(default=MISSING, lo=None, hi=None, choices=None, length=None, kind=float):
     """A dataclass field and its allowed values: ``lo <= value <= hi``,
     one of ``choices``; a list default makes a list field (stored as a
     tuple) of ``length`` = (min, max) items (default: as many as the
-    default has), each checked against the range."""
-    meta = {"range": (lo, hi), "choices": choices, "length": length}
+    default has), each checked against the range.  Without a default the
+    field is required (a fact with no sensible default, such as a run's
+    camera): loading refuses data without it; ``kind`` is then its type."""
+    meta = {"range": (lo, hi), "choices": choices, "length": length, "kind": kind}
+    if default is MISSING:
+        return field(metadata=meta)
     if isinstance(default, (list, tuple)):
         return field(default=tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -51,6 +55,14 @@ def table(cls):
 
 def _table_class(fld: dataclasses.Field):
     return fld.metadata.get("table")
+
+
+def _required(fld: dataclasses.Field) -> bool:
+    """A field without a default, or a table of a class with one."""
+    sub = _table_class(fld)
+    if sub is not None:
+        return any(_required(f) for f in dataclasses.fields(sub))
+    return fld.default is MISSING and fld.default_factory is MISSING
 
 
 def plain(obj):
@@ -93,6 +105,8 @@ def check_scalar(key: str, value: Any, default: Any, meta: dict, error):
 
 def _check_value(key: str, value: Any, fld: dataclasses.Field, error):
     default, meta = fld.default, fld.metadata
+    if default is MISSING:  # a required field: its kind stands for the default's type
+        default = meta["kind"]()
     if not isinstance(default, tuple):
         return check_scalar(key, value, default, meta, error)
     lo_n, hi_n = meta.get("length") or (len(default), len(default))
@@ -114,6 +128,10 @@ def _values(cls, data, where: str, current=None) -> dict:
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise error(f"{where}{unknown[0]}: unknown key; allowed keys: {', '.join(fields)}")
+    if current is None:
+        missing = [n for n, f in fields.items() if n not in data and _required(f)]
+        if missing:
+            raise error(f"{where}{missing[0]}: missing (it has no default)")
     out = {}
     for name, value in data.items():
         sub = _table_class(fields[name])
@@ -121,8 +139,10 @@ def _values(cls, data, where: str, current=None) -> dict:
             out[name] = _check_value(f"{where}{name}", value, fields[name], error)
         elif isinstance(value, sub):
             out[name] = value
+        elif current is None:
+            out[name] = sub(**_values(sub, value, f"[{name}] "))
         else:
-            base = getattr(current, name) if current is not None else sub()
+            base = getattr(current, name)
             out[name] = dataclasses.replace(base, **_values(sub, value, f"[{name}] ", base))
     return out
 
@@ -182,7 +202,9 @@ class Settings:
         """TOML text of every field, tables last, that :meth:`load` reads back.
 
         header: provenance written as a last ``[run]`` table (its dict values
-        as ``[run.<key>]`` tables; None values left out); loaders skip it.
+        as ``[run.<key>]`` tables; None values left out), which a loader
+        drops with :func:`without_provenance` (:meth:`load` refuses it, as
+        any unknown key).
         """
         d = self.to_dict()
         tables = [f.name for f in dataclasses.fields(self) if _table_class(f) is not None]
@@ -190,18 +212,27 @@ class Settings:
         for name in tables:
             lines += ["", f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in d[name].items()]
         if header:
-            lines += ["", "[run]"]
+            lines += ["", f"[{RUN_TABLE}]"]
             lines += [f"{k} = {_toml_value(v)}" for k, v in header.items()
                       if not isinstance(v, dict) and v is not None]
             for k, v in header.items():
                 if isinstance(v, dict):
-                    lines += ["", f"[run.{k}]"]
+                    lines += ["", f"[{RUN_TABLE}.{k}]"]
                     lines += [f"{_toml_key(kk)} = {_toml_value(vv)}" for kk, vv in v.items()
                               if vv is not None]
         return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------- TOML
+
+RUN_TABLE = "run"
+"""The provenance table :meth:`Settings.to_toml` writes last."""
+
+
+def without_provenance(data):
+    """``data`` without its ``[run]`` table."""
+    return {k: v for k, v in data.items() if k != RUN_TABLE} if isinstance(data, dict) else data
+
 
 def read_toml(path, error, what: str = "settings") -> dict:
     """The tables of a TOML file; ``error`` naming the file for a missing or

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from s3d_data.settings import Settings, SettingsError, read_toml, setting, table
+from s3d_data.settings import (Settings, SettingsError, read_toml, setting, table,
+                               without_provenance)
 
 class ConfigError(SettingsError):
     """A configuration that cannot be used; the message names the key and why."""
@@ -273,7 +274,7 @@ def config_from_dict(data: dict, origin: str = "<config>") -> TrainConfig:
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{origin}: expected a table, got {data!r}")
-    data = {k: v for k, v in data.items() if k != "run"}
+    data = without_provenance(data)
     base = data.pop("base", None)
     if base is None:
         return TrainConfig.from_dict(data, origin)

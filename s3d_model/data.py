@@ -141,7 +141,9 @@ def dataset_info(path, require_meanshape=True) -> DatasetInfo:
     image = spec.get("image") or {}
     camera = spec.get("camera") or {}
     image_only = bool(manifest.get("image_only", False)) or not camera.get("distance")
-    size = int(image.get("size", 64))
+    if not isinstance(image.get("size"), int):
+        raise DataError(f"{path / 'manifest.json'}: the spec gives no image size (spec.image.size)")
+    size = image["size"]
     el = None
     if "elevation_min_deg" in camera and "elevation_max_deg" in camera:
         el = (float(camera["elevation_min_deg"]), float(camera["elevation_max_deg"]))

@@ -5,7 +5,8 @@ For a run directory of ``s3d-train`` and a dataset of ``s3d-data render``:
 1. Two views per instance (``views_per_instance``), drawn from (seed, model
    id) by :func:`s3d_model.data.choose_views`, of the **val** and of the
    evaluated (**test**) split; the network predicts occupancy and pose for
-   each (the selector's hypothesis).
+   each through its one inference path (:meth:`S3DNet.infer`: the run's
+   test-time choice of hypothesis, and the other choices beside it).
 2. The binarisation threshold is the best of a sweep on **val** and is then
    applied unchanged to test (:func:`s3d_model.metrics.threshold_on_val`).
    The mean-shape baseline (the dataset's ``meanshape.npy``, the train
@@ -31,7 +32,10 @@ Output (``REPORT_DIR``)::
     pose_error_hist.png  geodesic errors
 
 With several runs, each gets a sub-directory named after it and
-``REPORT_DIR/report.{json,md}`` hold the combined tables.
+``REPORT_DIR/report.{json,md}`` hold the combined tables.  The threshold
+chosen on val also goes into each run, ``RUN_DIR/threshold.json``
+(:func:`s3d_model.run.save_threshold`), wherever REPORT_DIR is: s3d-predict
+reads it from there.
 """
 
 from __future__ import annotations
@@ -52,10 +56,9 @@ from s3d_data.files import (DeviceError, atomic_write_npz, atomic_write_png, ato
 
 from . import metrics as E
 from . import viz
-from .config import TrainConfig
 from .data import DataError, ViewSet, batches, dataset_info, load_views, resolve_dataset_dir
 from .network import S3DNet
-from .run import CHECKPOINT, RunError, load_checkpoint, model_from_checkpoint
+from .run import CHECKPOINT, RunError, RunRecord, load_run, run_dir_of, save_threshold
 
 REPORT_FORMAT = "s3d-eval-report/1"
 N_EXAMPLES = 8
@@ -84,23 +87,21 @@ def _jsonable(obj):
 
 # --------------------------------------------------------------------------- run + data
 
-def load_run(run_dir, device="cpu"):
-    """(checkpoint dict, model in eval mode) of a run directory (or a
-    checkpoint file); :class:`EvalError` with a one-line reason otherwise."""
+def open_run(run_dir, device="cpu"):
+    """(checkpoint dict, run record, network in eval mode) of a run directory
+    (or a checkpoint file); :class:`EvalError` with a one-line reason otherwise."""
     run_dir = Path(run_dir)
     if not run_dir.exists():
         raise EvalError(f"{run_dir}: no such run directory")
     if run_dir.is_dir() and not (run_dir / CHECKPOINT).is_file():
         raise EvalError(f"{run_dir}: no {CHECKPOINT}; is it a run directory of `s3d-train`?")
     try:
-        ckpt = load_checkpoint(run_dir)
-        model = model_from_checkpoint(ckpt, device)
+        return load_run(run_dir, device)
     except RunError as e:
         raise EvalError(str(e)) from None
     except (KeyError, RuntimeError, ValueError) as e:
         raise EvalError(f"{run_dir}: the checkpoint does not match this version of s3d_model "
                         f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
-    return ckpt, model
 
 
 def device_of(name="auto"):
@@ -136,60 +137,37 @@ def _load_split(info, split, views_per_instance, seed, required=True):
 
 # --------------------------------------------------------------------------- inference
 
-def choose_hypotheses(model, pose, V, mask=None, K=None, distance=None, size=32,
-                      depth_samples=32):
-    """The test-time hypothesis per image: ``model.choose`` (the run's
-    ``[model] pose_select``: the selector, or re-projection against the
-    input mask) where the network has it, else the selector.  Returns
-    (chosen, by_selector, by_silhouette or None) pose dicts."""
-    by_selector = model.select(pose)
-    by_sil = None
-    m = pose["azimuth"].shape[1]
-    if (mask is not None and K is not None and distance is not None and m > 1
-            and hasattr(model, "select_by_silhouette")):
-        H = mask.shape[-1]
-        size = min(int(size), H)
-        if H % size == 0:
-            by_sil = model.select(pose, model.select_by_silhouette(
-                pose, V, mask, K, distance, size, depth_samples))
-    mode = getattr(model.cfg, "pose_select", "selector")
-    chosen = by_sil if mode == "silhouette" and by_sil is not None else by_selector
-    return chosen, by_selector, by_sil
-
-
-def predict_viewset(model, views, device="cpu", batch_size=64, distance=None, size=32,
-                    depth_samples=32):
-    """The network's predictions for every view of a ViewSet (numpy).
+def predict_viewset(model, views, device, batch_size, distance, size, depth_samples):
+    """The network's predictions for every view of a ViewSet (numpy), through
+    :meth:`S3DNet.infer` with each view's mask and K (re-projection at
+    ``size`` pixels, ``depth_samples`` per ray, camera ``distance``).
 
     Returns dict: ``model_id`` (M,) str, ``view`` (M,) int, ``occupancy``
     (M, N, N, N) float32 (before thresholding), ``azimuth``, ``elevation``
-    (M,) degrees and ``R`` (M, 3, 3) of the chosen hypothesis (see
-    :func:`choose_hypotheses`; ``distance`` enables the silhouette choice),
-    ``hyp_R`` (M, H, 3, 3) of all hypotheses, ``R_selector`` (and
-    ``R_silhouette`` when computed); with poses also ``azimuth_gt``,
-    ``elevation_gt``, ``R_gt``; with voxels ``gt_index`` (M,) into
-    ``views.voxels``.
+    (M,) degrees and ``R`` (M, 3, 3) of the run's test-time choice,
+    ``hyp_R`` (M, H, 3, 3) of all hypotheses, ``R_selector`` and, with more
+    than one hypothesis, ``R_silhouette`` (the re-projection of the run's
+    ``pose_select_shape``); with poses also ``azimuth_gt``, ``elevation_gt``,
+    ``R_gt``; with voxels ``gt_index`` (M,) into ``views.voxels``.
     """
+    sil = "silhouette_meanshape" if model.cfg.pose_select_shape == "meanshape" else "silhouette"
     acc = {k: [] for k in ("occupancy", "azimuth", "elevation", "R", "hyp_R", "R_selector",
                            "R_silhouette")}
     model.eval()
     with torch.no_grad():
         for idx in batches(len(views), batch_size):
-            rgb = views.rgb[idx].to(device)
-            code = model.encode(rgb).float()
-            pose = model.pose(code)
-            V = model.compose(model.residual(code)).float()
-            sel, by_selector, by_sil = choose_hypotheses(
-                model, pose, V, views.mask[idx].to(device), views.K[idx].to(device), distance,
-                size, depth_samples)
-            acc["occupancy"].append(V.cpu().numpy().astype(np.float32))
-            acc["azimuth"].append(sel["azimuth"].double().cpu().numpy())
-            acc["elevation"].append(sel["elevation"].double().cpu().numpy())
-            acc["R"].append(sel["R"].double().cpu().numpy())
-            acc["hyp_R"].append(pose["R"].double().cpu().numpy())
-            acc["R_selector"].append(by_selector["R"].double().cpu().numpy())
-            if by_sil is not None:
-                acc["R_silhouette"].append(by_sil["R"].double().cpu().numpy())
+            out = model.infer(views.rgb[idx].to(device), views.mask[idx].to(device),
+                              views.K[idx].to(device), distance, size, depth_samples,
+                              choices=(sil,))
+            chosen = out.pose()
+            acc["occupancy"].append(out.voxels.cpu().numpy().astype(np.float32))
+            acc["azimuth"].append(chosen["azimuth"].double().cpu().numpy())
+            acc["elevation"].append(chosen["elevation"].double().cpu().numpy())
+            acc["R"].append(chosen["R"].double().cpu().numpy())
+            acc["hyp_R"].append(out.hypotheses["R"].double().cpu().numpy())
+            acc["R_selector"].append(out.pose("selector")["R"].double().cpu().numpy())
+            if out.hypotheses["azimuth"].shape[1] > 1:
+                acc["R_silhouette"].append(out.pose(sil)["R"].double().cpu().numpy())
     out = {k: np.concatenate(v) for k, v in acc.items() if v}
     out["model_id"] = np.array([views.model_ids[i] for i in views.model_index.tolist()])
     out["view"] = views.view.numpy().astype(np.int64)
@@ -230,6 +208,7 @@ class Subject:
 
     run_dir: Path
     ckpt: dict
+    record: RunRecord
     model: S3DNet
     info: object
     """The dataset (:class:`s3d_model.data.DatasetInfo`)."""
@@ -247,11 +226,9 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
     """Step 1, the checks: the run, its dataset and the views of both
     splits, or an :class:`EvalError` saying what does not fit."""
     dev = device_of(device)
-    ckpt, model = load_run(run_dir, dev)
-    meta = ckpt["meta"]
+    ckpt, record, model = open_run(run_dir, dev)
     try:
-        info = dataset_info(dataset_for_run(data_dir, meta.get("category")),
-                            require_meanshape=False)
+        info = dataset_info(dataset_for_run(data_dir, record.category), require_meanshape=False)
     except DataError as e:
         raise EvalError(str(e)) from None
     if info.image_only:
@@ -264,7 +241,7 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
     if info.meanshape is not None and info.meanshape.shape != ms_model.shape:
         raise EvalError(f"{info.path}: voxel size {info.meanshape.shape[0]} but the run's "
                         f"network makes {ms_model.shape[0]}^3 grids")
-    same = info.manifest_sha256 == meta.get("manifest_sha256")
+    same = info.manifest_sha256 == record.manifest_sha256
     if not same:
         log(f"s3d-eval: note: {info.path} is not the dataset {run_dir} was trained on "
             "(manifest sha256 differs)")
@@ -287,15 +264,14 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
         meanshape, ms_source = info.meanshape, "dataset meanshape.npy"
     else:
         meanshape, ms_source = ms_model, "run checkpoint"
-    return Subject(Path(run_dir), ckpt, model, info, same, test, val, meanshape, ms_source,
-                   float(meta["distance"]), dev)
+    return Subject(Path(run_dir), ckpt, record, model, info, same, test, val, meanshape,
+                   ms_source, record.camera.distance, dev)
 
 
 def predictions(sub: Subject, batch_size=64):
     """Step 2: the network's predictions of the test and the val views."""
-    data = TrainConfig.from_dict(sub.ckpt["config"], origin="checkpoint config").data
-    args = dict(distance=sub.distance, size=data.silhouette_size,
-                depth_samples=data.depth_samples)
+    args = dict(distance=sub.distance, size=sub.record.silhouette_size,
+                depth_samples=sub.record.depth_samples)
     P = predict_viewset(sub.model, sub.test, sub.device, batch_size, **args)
     PV = predict_viewset(sub.model, sub.val, sub.device, batch_size, **args) \
         if sub.val is not None else None
@@ -402,17 +378,16 @@ def surface_numbers(sub: Subject, P, th, ms_th, n_points, size_m) -> dict:
 
 def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed) -> dict:
     """Step 6, the report's first part: what was evaluated, on what."""
-    ckpt, meta, info = sub.ckpt, sub.ckpt["meta"], sub.info
-    cfg = ckpt["config"]
+    record, info = sub.record, sub.info
     return {
         "format": REPORT_FORMAT,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "run": {"dir": str(sub.run_dir.resolve()), "step": int(ckpt.get("step", 0)),
-                "config_name": cfg.get("name"), "supervision": cfg.get("supervision"),
-                "train_dataset": meta.get("dataset"),
-                "train_dataset_sha256": meta.get("manifest_sha256"),
-                "category": meta.get("category"), "versions": meta.get("versions")},
-        "config": cfg,
+        "run": {"dir": str(sub.run_dir.resolve()), "step": int(sub.ckpt["step"]),
+                "config_name": record.config.name, "supervision": record.config.supervision,
+                "train_dataset": record.dataset,
+                "train_dataset_sha256": record.manifest_sha256,
+                "category": record.category, "versions": record.versions},
+        "config": record.config.to_dict(),
         "dataset": {"path": str(info.path.resolve()), "category": info.category,
                     "manifest_sha256": info.manifest_sha256, "same_as_training": sub.same_dataset,
                     "meanshape": sub.meanshape_source},
@@ -798,4 +773,10 @@ def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val"
     # An interrupted evaluation leaves no mix of old and new files in REPORT_DIR.
     with staged_dir(out_dir) as stage:
         _write_all(stage, results, single, split, pictures)
+    for run, (report, *_) in zip(run_dirs, results):
+        if report["iou_threshold_source"] != "fixed":  # chosen on val: it goes with the run
+            save_threshold(run_dir_of(run), report["iou_threshold"],
+                           chosen_on=report["iou_threshold_source"],
+                           dataset_sha256=report["dataset_sha256"],
+                           report=str(out_dir.resolve()))
     return [r for r, *_ in results]

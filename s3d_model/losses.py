@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from .config import TrainConfig
-from .network import S3DNet
+from .network import S3DNet, silhouette_errors
 from .projection import camera_translation, project_silhouette
 
 
@@ -41,20 +41,11 @@ def _shape(model: S3DNet, code, stage: int):
 def _best_hypotheses(model: S3DNet, pose, V, batch, cfg: TrainConfig, distance: float):
     """(B,) index of the hypothesis whose silhouette (at ``hypothesis_size``,
     no gradients) best matches each mask."""
-    hs, size = cfg.data.hypothesis_size, cfg.data.silhouette_size
-    B, m = pose["azimuth"].shape
-    with torch.no_grad():
-        K_h = batch["K"].clone()
-        K_h[:, :2] *= hs / size
-        mask_h = F.avg_pool2d(batch["mask"][:, None], size // hs)
-        V_h = (model.meanshape.float().expand(B, -1, -1, -1)
-               if cfg.data.hypothesis_shape == "meanshape" else V.detach())
-        t = camera_translation(B * m, distance, V.device)
-        sil_all = project_silhouette(
-            V_h.repeat_interleave(m, 0), K_h.repeat_interleave(m, 0),
-            pose["R"].detach().reshape(B * m, 3, 3), t, hs, cfg.data.hypothesis_depth_samples)
-        err = ((sil_all.reshape(B, m, hs, hs) - mask_h) ** 2).mean((-1, -2))
-    return err.argmin(1)
+    V_h = (model.meanshape.float().expand(V.shape[0], -1, -1, -1)
+           if cfg.data.hypothesis_shape == "meanshape" else V.detach())
+    return silhouette_errors(V_h, batch["K"], pose["R"].detach(), distance, batch["mask"],
+                             cfg.data.hypothesis_size,
+                             cfg.data.hypothesis_depth_samples).argmin(1)
 
 
 def silhouette_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: float):

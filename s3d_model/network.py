@@ -25,13 +25,14 @@ decoder's output (B, 1, D, H, W) is read with D = i, H = j, W = k.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .projection import project_silhouette, rotation_from_cos_sin
+from .projection import camera_translation, project_silhouette, rotation_from_cos_sin
 
 _SLOPE = 0.2
 _EPS = 0.01
@@ -45,7 +46,7 @@ def decoder_resolution(cfg: ModelConfig) -> int:
 class Encoder(nn.Module):
     """Image (B, 3, S, S) in [0, 1] -> code (B, bottleneck[-1])."""
 
-    def __init__(self, cfg: ModelConfig, image_size: int = 64, in_channels: int = 3):
+    def __init__(self, cfg: ModelConfig, image_size: int, in_channels: int = 3):
         super().__init__()
         layers, c_in, side = [], in_channels, image_size
         for c in cfg.encoder_channels:
@@ -128,12 +129,72 @@ class ShapeDecoder(nn.Module):
         return self.up(x)[:, 0]
 
 
-class S3DNet(nn.Module):
-    """The whole model.  ``meanshape`` (N, N, N) in [0, 1] is a buffer (saved
-    with the weights); ``elevation_range`` (lo, hi) degrees maps the
-    elevation logit; ``image_size`` is the input side."""
+def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples):
+    """How well each pose hypothesis explains a mask: (B, M) mean squared
+    difference between the silhouette of ``voxels[b]`` (B, N, N, N) seen
+    through each rotation ``R[b, m]`` (B, M, 3, 3) -- K (B, 3, 3) of the
+    mask's image, t = (0, 0, ``distance``) -- rendered at ``size`` pixels
+    with ``depth_samples`` per ray, and ``mask[b]`` (B, H, H) box-filtered
+    to ``size`` (which must divide H).  The training's best hypothesis and
+    the test-time re-projection choice are both its argmin; no gradients."""
+    B, m = R.shape[:2]
+    H = mask.shape[-1]
+    if H % size:
+        raise ValueError(f"silhouette_errors: size {size} must divide the mask's {H}")
+    with torch.no_grad():
+        mask_s = F.avg_pool2d(mask.float()[:, None], H // size)  # (B, 1, s, s)
+        K_s = K.float().clone()
+        K_s[:, :2] *= size / H
+        t = camera_translation(B * m, distance, voxels.device)
+        sil = project_silhouette(voxels.float().repeat_interleave(m, 0),
+                                 K_s.repeat_interleave(m, 0), R.float().reshape(B * m, 3, 3), t,
+                                 size, depth_samples)
+        return ((sil.reshape(B, m, size, size) - mask_s) ** 2).mean((-1, -2))
 
-    def __init__(self, cfg: ModelConfig, meanshape, elevation_range=(0.0, 40.0), image_size=64):
+
+CHOICES = ("selector", "silhouette", "silhouette_meanshape")
+"""The test-time choices of one of the M pose hypotheses: the selector's
+logits (from the image alone); the hypothesis whose re-projection of the
+predicted V, or of the mean shape, best matches the input's mask."""
+
+
+def test_time_choice(cfg: ModelConfig) -> str:
+    """The choice (:data:`CHOICES`) of ``[model] pose_select`` / ``pose_select_shape``."""
+    if cfg.pose_select == "selector":
+        return "selector"
+    return "silhouette_meanshape" if cfg.pose_select_shape == "meanshape" else "silhouette"
+
+
+@dataclass
+class Inference:
+    """What the network makes of B images (:meth:`S3DNet.infer`)."""
+
+    voxels: torch.Tensor
+    """(B, N, N, N) V in [0, 1], indexed [x, y, z]."""
+    residual: torch.Tensor
+    """(B, N, N, N) dV."""
+    hypotheses: dict
+    """All M pose hypotheses (:meth:`S3DNet.pose`): cos, sin, azimuth,
+    elevation (B, M) degrees, R (B, M, 3, 3), logits (B, M) or None."""
+    choices: dict
+    """{choice (:data:`CHOICES`): (B,) long index of its hypothesis}: the
+    selector's always, the re-projection choices where a mask was given."""
+    chosen: str
+    """The test-time choice: the run's, where a mask was given, else the selector."""
+
+    def pose(self, choice: str | None = None) -> dict:
+        """The hypothesis of ``choice`` (default: the chosen one) per image:
+        cos, sin, azimuth, elevation (B,), R (B, 3, 3)."""
+        return S3DNet.select(self.hypotheses, self.choices[choice or self.chosen])
+
+
+class S3DNet(nn.Module):
+    """The whole model.  ``meanshape`` (N, N, N) in [0, 1]; ``elevation_range``
+    (lo, hi) degrees maps the elevation logit; ``image_size`` is the input
+    side.  The mean shape and the range are buffers, not saved with the
+    weights: the run record (:mod:`s3d_model.run`) holds them."""
+
+    def __init__(self, cfg: ModelConfig, meanshape, elevation_range, image_size):
         super().__init__()
         meanshape = torch.as_tensor(meanshape, dtype=torch.float32)
         n = decoder_resolution(cfg)
@@ -143,15 +204,16 @@ class S3DNet(nn.Module):
                              f"{len(cfg.decoder_channels)} entries: 4 * 2^(entries + 1) = {n})")
         self.cfg = cfg
         self.image_size = int(image_size)
-        self.register_buffer("meanshape", meanshape.clone())
+        self.register_buffer("meanshape", meanshape.clone(), persistent=False)
         self.register_buffer("elevation_range", torch.tensor([float(elevation_range[0]),
-                                                              float(elevation_range[1])]))
+                                                              float(elevation_range[1])]),
+                             persistent=False)
         self.encoder = Encoder(cfg, image_size)
         self.pose_head = PoseHead(cfg, self.encoder.code_size)
         self.decoder = ShapeDecoder(cfg, self.encoder.code_size)
 
-    # The parts, for per-part learning rates and the frozen stage.
     def param_groups(self):
+        """{part name: its parameters}, for per-part learning rates and the frozen stage."""
         return {"encoder": list(self.encoder.parameters()),
                 "pose": list(self.pose_head.parameters()),
                 "decoder": list(self.decoder.parameters())}
@@ -193,78 +255,69 @@ class S3DNet(nn.Module):
         return (self.meanshape + residual).clamp(0.0, 1.0)
 
     @staticmethod
+    def selector_index(pose):
+        """(B,) the selector's hypothesis per image (hypothesis 0 when M = 1)."""
+        logits = pose["logits"]
+        if logits is not None:
+            return logits.argmax(-1)
+        return torch.zeros(pose["azimuth"].shape[0], dtype=torch.long,
+                           device=pose["azimuth"].device)
+
+    @staticmethod
     def select(pose, index=None):
         """One hypothesis per image: ``index`` (B,) long, or the selector's
-        choice (hypothesis 0 when M = 1).  Returns a dict of (B, ...) tensors."""
+        choice.  Returns a dict of (B, ...) tensors."""
         if index is None:
-            logits = pose["logits"]
-            index = (logits.argmax(-1) if logits is not None
-                     else torch.zeros(pose["azimuth"].shape[0], dtype=torch.long,
-                                      device=pose["azimuth"].device))
+            index = S3DNet.selector_index(pose)
         ar = torch.arange(index.shape[0], device=index.device)
         return {k: v[ar, index] for k, v in pose.items() if k != "logits" and v is not None}
 
-    @torch.no_grad()
-    def select_by_silhouette(self, pose, voxels, mask, K, distance, size=32, depth_samples=32,
-                             shape=None):
-        """The hypothesis whose silhouette best matches the input's mask.
-
-        Projects a shape through each of the M hypotheses of ``pose`` (K
-        (B, 3, 3) of the mask's image, t = (0, 0, ``distance``)) at ``size``
-        pixels and returns the index (B,) of the smallest mean squared
-        difference to ``mask`` (B, H, W) box-filtered to ``size``.  The shape
-        is ``voxels`` (B, N, N, N), the predicted V, or the mean shape, as
-        ``shape`` (``predicted`` / ``meanshape``; default
-        ``cfg.pose_select_shape``) says.  Uses only the input's mask (no pose
-        or 3D label): the test-time choice of ``pose_select = "silhouette"``.
-        """
+    def _by_silhouette(self, pose, shape, mask, K, distance, size, depth_samples):
         B, m = pose["azimuth"].shape
         if m == 1:
             return torch.zeros(B, dtype=torch.long, device=mask.device)
-        if (shape or self.cfg.pose_select_shape) == "meanshape":
-            voxels = self.meanshape.expand(B, -1, -1, -1)
-        H = mask.shape[-1]
-        size = min(int(size), H)
-        if H % size:
-            raise ValueError(f"select_by_silhouette: size {size} must divide the mask's {H}")
-        mask_s = F.avg_pool2d(mask.float()[:, None], H // size)  # (B, 1, s, s)
-        K_s = K.float().clone()
-        K_s[:, :2] *= size / H
-        t = torch.zeros(B * m, 3, device=voxels.device)
-        t[:, 2] = float(distance)
-        sil = project_silhouette(voxels.float().repeat_interleave(m, 0), K_s.repeat_interleave(m, 0),
-                                 pose["R"].float().reshape(B * m, 3, 3), t, size, depth_samples)
-        err = ((sil.reshape(B, m, size, size) - mask_s) ** 2).mean((-1, -2))
-        return err.argmin(1)
+        return silhouette_errors(shape, K, pose["R"], distance, mask, size,
+                                 depth_samples).argmin(1)
 
-    def choose(self, pose, voxels=None, mask=None, K=None, distance=None, size=32,
-               depth_samples=32):
-        """The test-time hypothesis per image, as ``cfg.pose_select`` says:
-        the selector's logits, or (``silhouette``, when ``mask``, ``K`` and
-        ``distance`` are given) :meth:`select_by_silhouette`."""
-        if (self.cfg.pose_select == "silhouette" and mask is not None and K is not None
-                and distance is not None and pose["azimuth"].shape[1] > 1):
-            index = self.select_by_silhouette(pose, voxels, mask, K, distance, size, depth_samples)
-            return self.select(pose, index)
-        return self.select(pose)
+    def infer(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None,
+              choices=()) -> Inference:
+        """The one inference path: images (B, H, W, 3) uint8 -> voxels and a pose.
 
-    def forward(self, rgb, mask=None, K=None, distance=None):
-        """Prediction for images: dict with ``voxels`` (B, N, N, N), ``residual``
-        and the chosen pose (``azimuth``, ``elevation`` degrees, ``R``).
-
-        With ``pose_select = "silhouette"`` pass the input's ``mask``
-        (B, H, W) in [0, 1], its ``K`` (B, 3, 3) and the camera ``distance``
-        to pick the hypothesis by re-projection; without them (or with
-        ``selector``) the selector's logits pick it."""
-        code = self.encode(rgb)
+        Without a mask the selector chooses the pose.  With the input's
+        ``mask`` (B, H, W) in [0, 1], its ``K`` (B, 3, 3) and the camera
+        ``distance``, the run's test-time choice (``[model] pose_select``;
+        re-projection at ``size`` pixels and ``depth_samples`` per ray, the
+        run's silhouette size and depth samples) is made, and so are the
+        other ``choices`` asked for (for a report of every way to choose).
+        """
+        code = self.encode(rgb).float()
         dv = self.residual(code)
-        V = self.compose(dv)
-        out = self.choose(self.pose(code), V, mask, K, distance)
-        out.update(voxels=V, residual=dv)
-        return out
+        V = self.compose(dv).float()
+        pose = self.pose(code)
+        B = pose["azimuth"].shape[0]
+        made = {"selector": self.selector_index(pose)}
+        chosen = "selector"
+        if mask is not None and K is not None and distance is not None:
+            if size is None or depth_samples is None:
+                raise ValueError("infer: a mask needs the re-projection's size and depth_samples")
+            size = min(int(size), mask.shape[-1])
+            chosen = test_time_choice(self.cfg)
+            for name in dict.fromkeys((chosen, *choices)):
+                if name != "selector":
+                    shape = (V if name == "silhouette"
+                             else self.meanshape.expand(B, -1, -1, -1))
+                    made[name] = self._by_silhouette(pose, shape, mask, K, distance, size,
+                                                     depth_samples)
+        return Inference(V, dv, pose, made, chosen)
+
+    def forward(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None):
+        """:meth:`infer` as a dict: ``voxels`` (B, N, N, N), ``residual`` and
+        the chosen pose (``cos``, ``sin``, ``azimuth``, ``elevation`` degrees, ``R``)."""
+        out = self.infer(rgb, mask, K, distance, size, depth_samples)
+        return {**out.pose(), "voxels": out.voxels, "residual": out.residual}
 
 
-def build_model(cfg: ModelConfig, meanshape, elevation_range=(0.0, 40.0), image_size=64) -> S3DNet:
+def build_model(cfg: ModelConfig, meanshape, elevation_range, image_size) -> S3DNet:
     """The network of ``cfg`` (a :class:`ModelConfig`, or a TrainConfig whose
     ``model`` is used) around ``meanshape`` (N, N, N)."""
     cfg = getattr(cfg, "model", cfg)

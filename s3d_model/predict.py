@@ -20,10 +20,14 @@ Output directory::
                   t, K, the hypotheses, threshold, units
     preview.png   input | network input | surface from the predicted view, +90, +180 deg
 
+The camera (K from the field of view, the distance), the mean shape and
+the test-time pose choice come from the run record in the checkpoint
+(:mod:`s3d_model.run`), so a run predicts the same wherever it is copied.
 The threshold is ``--threshold``, else the one ``s3d-eval`` chose on val
-(``RUN_DIR/eval/report.json``), else 0.5.  Every input is read and checked
-before anything is written; each output directory is written under a
-temporary name and renamed, so it is either complete or absent.
+and stored with the run (``RUN_DIR/threshold.json``), else 0.5.  Every
+input is read and checked before anything is written; each output
+directory is written under a temporary name and renamed, so it is either
+complete or absent.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from __future__ import annotations
 import io
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,13 +46,18 @@ from s3d_data.files import atomic_write_bytes, png_bytes, staged_dir
 
 from . import metrics as E
 from . import viz
-from .evaluate import EvalError, choose_hypotheses, device_of, load_run
-from .projection import extrinsics, intrinsics, project_silhouette
+from .evaluate import EvalError, device_of, open_run
+from .projection import extrinsics, project_silhouette
+from .run import RunRecord
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 MASK_MARKS = (".mask", "_mask", "-mask")
-DEFAULT_FOV = 52.0
 DEFAULT_POINTS = 4096
+DEFAULT_THRESHOLD = 0.5
+"""The voxel threshold of a run that s3d-eval has not evaluated."""
+EMPTY_FILL = 0.58
+"""The crop fill where the run's mean shape has no cell above the level
+(about what a rendered mug fills)."""
 
 
 class PredictError(ValueError):
@@ -57,46 +66,33 @@ class PredictError(ValueError):
 
 @dataclass
 class Predictor:
+    """A run ready to predict: its network, its record and the choices of
+    this prediction (threshold, crop fill)."""
+
     model: object
-    ckpt: dict
+    record: RunRecord
+    step: int
     run_dir: Path
     device: object
-    image_size: int
-    K: np.ndarray
-    distance: float
     threshold: float
     threshold_source: str
     fill: float
-    info: dict = field(default_factory=dict)
+
+    @property
+    def image_size(self) -> int:
+        return self.record.camera.image_size
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) intrinsics of the network's input image."""
+        return self.record.camera.K()
+
+    @property
+    def distance(self) -> float:
+        return self.record.camera.distance
 
 
 # --------------------------------------------------------------------------- run
-
-def _fov_of_run(meta):
-    """The training data's field of view (its manifest), else the default."""
-    ds = meta.get("dataset")
-    if ds:
-        try:
-            spec = json.loads((Path(ds) / "manifest.json").read_text()).get("spec") or {}
-            fov = (spec.get("camera") or {}).get("fov_deg")
-            if fov:
-                return float(fov), "training dataset manifest"
-        except (OSError, ValueError):
-            pass
-    return DEFAULT_FOV, "default"
-
-
-def _threshold_of_run(run_dir):
-    path = Path(run_dir) / "eval" / "report.json"
-    try:
-        rep = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    th = rep.get("iou_threshold") if isinstance(rep, dict) else None
-    if isinstance(th, (int, float)) and 0 < th < 1:
-        return float(th)
-    return None
-
 
 def expected_fill(model, K, distance, level=0.3):
     """How much of the image side the run's mean shape fills in a rendered
@@ -104,7 +100,7 @@ def expected_fill(model, K, distance, level=0.3):
     side of the silhouette's bounding box, over the image side."""
     ms = (model.meanshape.detach().cpu().float() > level).float()
     if not ms.any():
-        return 0.58
+        return EMPTY_FILL
     lo, hi = (float(x) for x in model.elevation_range.cpu())
     az = torch.arange(0.0, 360.0, 30.0)
     R, t = extrinsics(az, torch.full_like(az, 0.5 * (lo + hi)), distance)
@@ -118,30 +114,26 @@ def expected_fill(model, K, distance, level=0.3):
         ys, xs = np.nonzero(s > 0.5)
         if len(ys):
             fr.append(max(ys.max() - ys.min() + 1, xs.max() - xs.min() + 1) / size)
-    return float(np.median(fr)) if fr else 0.58
+    return float(np.median(fr)) if fr else EMPTY_FILL
 
 
 def load_predictor(run_dir, device="auto", threshold=None, fill=None) -> Predictor:
+    """The run ``run_dir`` (or its checkpoint file) ready to predict."""
     try:
         dev = device_of(device)
-        ckpt, model = load_run(run_dir, dev)
+        ckpt, record, model = open_run(run_dir, dev)
     except EvalError as e:
         raise PredictError(str(e)) from None
-    meta = ckpt.get("meta", {})
-    size = int(model.image_size)
-    fov, fov_src = _fov_of_run(meta)
-    K = intrinsics(size, fov).double().numpy()
-    distance = float(meta.get("distance") or 2.0)
     if threshold is not None:
         th, src = float(threshold), "--threshold"
+    elif record.threshold is not None:
+        th, src = record.threshold, "s3d-eval (chosen on val)"
     else:
-        found = _threshold_of_run(run_dir) if Path(run_dir).is_dir() else None
-        th, src = (found, "s3d-eval (chosen on val)") if found is not None else (0.5, "default")
+        th, src = DEFAULT_THRESHOLD, "default"
     if fill is None:
-        fill = expected_fill(model, K, distance)
-    return Predictor(model=model, ckpt=ckpt, run_dir=Path(run_dir), device=dev, image_size=size,
-                     K=K, distance=distance, threshold=th, threshold_source=src,
-                     fill=float(fill), info={"fov_deg": fov, "fov_source": fov_src})
+        fill = expected_fill(model, record.camera.K(), record.camera.distance)
+    return Predictor(model=model, record=record, step=int(ckpt["step"]), run_dir=Path(run_dir),
+                     device=dev, threshold=th, threshold_source=src, fill=float(fill))
 
 
 # --------------------------------------------------------------------------- input
@@ -209,7 +201,7 @@ def _resize(img, size):
     return np.asarray(im.resize((size, size), method))
 
 
-def prepare_input(rgb, mask=None, size=64, fill=0.58, margin_color=255):
+def prepare_input(rgb, mask, size, fill=None, margin_color=255):
     """(network input (size, size, 3) uint8, its mask (size, size) float32
     or None, how it was made (dict)).
 
@@ -226,6 +218,8 @@ def prepare_input(rgb, mask=None, size=64, fill=0.58, margin_color=255):
                                f"channel); only a square rendered view can go in as it is")
         out = rgb if H == size else _resize(rgb, size)
         return out, None, {"mode": "as-is" if H == size else "resized", "size": [W, H]}
+    if fill is None:
+        raise ValueError("prepare_input: a photo with a mask needs the crop's fill")
     if not 0.05 <= fill <= 1.0:
         raise PredictError(f"--fill {fill}: must be between 0.05 and 1")
     m = mask.astype(np.float32)
@@ -312,33 +306,29 @@ def run_network(predictor: Predictor, net_rgb, net_mask=None):
     """Predictions for inputs (B, S, S, 3) uint8 (and their masks (B, S, S),
     which let a run with ``pose_select = "silhouette"`` choose the pose by
     re-projection): list of dicts."""
-    model = predictor.model
-    dev = predictor.device
+    model, dev, record = predictor.model, predictor.device, predictor.record
     x = torch.from_numpy(np.array(net_rgb, dtype=np.uint8)).to(dev)
-    cfg = predictor.ckpt.get("config", {}).get("data", {})
+    mask = K = None
+    if net_mask is not None:
+        mask = torch.from_numpy(np.array(net_mask, dtype=np.float32)).to(dev)
+        K = torch.as_tensor(predictor.K, dtype=torch.float32, device=dev).expand(len(x), 3, 3)
     with torch.no_grad():
-        code = model.encode(x).float()
-        pose = model.pose(code)
-        Vt = model.compose(model.residual(code)).float()
-        mask = K = None
-        if net_mask is not None:
-            mask = torch.from_numpy(np.array(net_mask, dtype=np.float32)).to(dev)
-            K = torch.as_tensor(predictor.K, dtype=torch.float32, device=dev).expand(len(x), 3, 3)
-        sel, _, _ = choose_hypotheses(model, pose, Vt, mask, K, predictor.distance,
-                                      int(cfg.get("silhouette_size", 32)),
-                                      int(cfg.get("depth_samples", 32)))
-        V = Vt.cpu().numpy()
-    probs = (torch.softmax(pose["logits"], -1).cpu().numpy() if pose["logits"] is not None
+        out = model.infer(x, mask, K, predictor.distance, record.silhouette_size,
+                          record.depth_samples)
+    sel, hyp = out.pose(), out.hypotheses
+    V = out.voxels.cpu().numpy()
+    probs = (torch.softmax(hyp["logits"], -1).cpu().numpy() if hyp["logits"] is not None
              else np.ones((len(V), 1)))
-    out = []
+    results = []
     for i in range(len(V)):
-        hyps = [{"azimuth_deg": float(pose["azimuth"][i, h]),
-                 "elevation_deg": float(pose["elevation"][i, h]),
-                 "probability": float(probs[i, h])} for h in range(pose["azimuth"].shape[1])]
-        out.append({"occupancy": V[i].astype(np.float32),
-                    "azimuth": float(sel["azimuth"][i]), "elevation": float(sel["elevation"][i]),
-                    "R": sel["R"][i].double().cpu().numpy(), "hypotheses": hyps})
-    return out
+        hyps = [{"azimuth_deg": float(hyp["azimuth"][i, h]),
+                 "elevation_deg": float(hyp["elevation"][i, h]),
+                 "probability": float(probs[i, h])} for h in range(hyp["azimuth"].shape[1])]
+        results.append({"occupancy": V[i].astype(np.float32),
+                        "azimuth": float(sel["azimuth"][i]),
+                        "elevation": float(sel["elevation"][i]),
+                        "R": sel["R"][i].double().cpu().numpy(), "hypotheses": hyps})
+    return results
 
 
 # --------------------------------------------------------------------------- files
@@ -416,8 +406,8 @@ def outputs_of(result, predictor: Predictor, net_rgb, orig_rgb, info, size_m=Non
         "units": "m" if size_m else "normalised (longest side 1)",
         "size_m": float(size_m) if size_m else None,
         "n_vertices": int(len(verts)), "n_faces": int(len(faces)), "n_points": int(len(pts)),
-        "input": info, "run": str(predictor.run_dir), "step": int(predictor.ckpt.get("step", 0)),
-        "fov_deg": predictor.info.get("fov_deg"),
+        "input": info, "run": str(predictor.run_dir), "step": predictor.step,
+        "fov_deg": predictor.record.camera.fov_deg,
     }
     files = {
         "voxels.npy": buf.getvalue(),

@@ -153,7 +153,7 @@ def _sample_grid(voxels, grid):
     return occ.reshape(B, *lead)
 
 
-def project_silhouette(voxels, K, R, t, image_size, depth_samples=64, chunk_pixels=None):
+def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=None):
     """Differentiable silhouettes of voxel grids.
 
     voxels: (B, N, N, N) float occupancy in [0, 1], indexed [i, j, k] <->

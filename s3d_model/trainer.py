@@ -67,8 +67,8 @@ from .config import TrainConfig, load_config
 from .data import DataError, DatasetInfo, EpochSampler, ViewSet, dataset_info, load_views
 from .losses import LOSSES
 from .network import build_model, decoder_resolution
-from .run import CHECKPOINT, CONFIG, METRICS, SUMMARY, CHECKPOINT_FORMAT, RunError
-from .run import load_checkpoint
+from .run import CHECKPOINT, CHECKPOINT_FORMAT, CONFIG, METRICS, SUMMARY, RunCamera, RunError
+from .run import RunRecord, load_checkpoint
 from .validation import History, check_collapse, collapse_judged, validate, validation_picture
 
 RUN_PACKAGES = ("torch", "numpy", "s3d", "scipy", "pillow")
@@ -104,7 +104,7 @@ def _resumed_config(out_dir: Path, config, steps, seed):
         raise TrainError(f"{out_dir}: no {CHECKPOINT} to resume from"
                          + ("" if out_dir.exists() else " (the directory does not exist)"))
     ckpt = load_checkpoint(ckpt_path)
-    cfg = TrainConfig.from_dict(ckpt["config"], origin=f"{ckpt_path} (config)")
+    cfg = ckpt["run"].config
     if config is not None:
         diff = _same_except(load_config(config), cfg)
         if diff:
@@ -147,10 +147,7 @@ def resolve_config(out_dir: Path, config=None, steps=None, resume=False, seed=No
     init_ckpt = None
     if init is not None:
         init_ckpt = load_checkpoint(init)
-        try:
-            cfg = cfg.replace(model=init_ckpt["config"]["model"])
-        except RunError as e:
-            raise TrainError(f"config with the --init checkpoint's [model]: {e}") from None
+        cfg = cfg.replace(model=init_ckpt["run"].config.model)
     return cfg, None, init_ckpt
 
 
@@ -158,28 +155,35 @@ def resolve_config(out_dir: Path, config=None, steps=None, resume=False, seed=No
 
 @dataclass
 class RunData:
-    """What a run trains on: the dataset, its views and the camera."""
+    """What a run trains on: the dataset, its views, the mean shape and the camera."""
 
     info: DatasetInfo
     train: ViewSet
     val: ViewSet | None
     meanshape: np.ndarray
     """(N, N, N) float32: the dataset's, or the checkpoint's that the run continues."""
-    elevation_range: tuple
-    distance: float
+    camera: RunCamera
 
 
 def _camera_and_shape(info: DatasetInfo, source):
-    """(mean shape, elevation range, distance) of a run: the dataset's, or
-    those of the checkpoint it continues or starts from (``source``)."""
+    """(mean shape, camera as a dict) of a run: the dataset's, or the mean
+    shape and pose range of the checkpoint it continues or starts from
+    (``source``) with the dataset's camera where it gives one (an image-only
+    dataset may not)."""
+    camera = {"image_size": info.image_size, "fov_deg": info.fov_deg,
+              "distance": info.distance}
+    if info.elevation_range is not None:
+        camera["elevation_min_deg"], camera["elevation_max_deg"] = info.elevation_range
     if source is None:
-        return info.meanshape, info.elevation_range, info.distance
-    meanshape = source["model"]["meanshape"].cpu().numpy()
-    if info.meanshape is not None and info.meanshape.shape != meanshape.shape:
+        return info.meanshape, camera
+    record = source["run"]
+    if info.meanshape is not None and info.meanshape.shape != record.meanshape.shape:
         raise TrainError(f"{info.path}: voxel size {info.meanshape.shape[0]} but the "
-                         f"checkpoint's model makes {meanshape.shape[0]}^3 grids")
-    return (meanshape, tuple(source["meta"]["elevation_range"]),
-            info.distance or source["meta"]["distance"])
+                         f"checkpoint's model makes {record.meanshape.shape[0]}^3 grids")
+    c = record.camera
+    camera.update(elevation_min_deg=c.elevation_min_deg, elevation_max_deg=c.elevation_max_deg,
+                  fov_deg=info.fov_deg or c.fov_deg, distance=info.distance or c.distance)
+    return record.meanshape, camera
 
 
 def _check_sizes(info: DatasetInfo, cfg: TrainConfig, meanshape):
@@ -200,16 +204,18 @@ def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:
     views it trains and validates on."""
     source = ckpt or init_ckpt
     info = dataset_info(data_dir, require_meanshape=source is None)
-    if ckpt is not None and info.manifest_sha256 != ckpt["meta"]["manifest_sha256"]:
+    if ckpt is not None and info.manifest_sha256 != ckpt["run"].manifest_sha256:
         raise TrainError(f"{info.path}: the dataset changed since this run started (manifest "
                          "sha256 differs); start a new run")
-    meanshape, el_range, distance = _camera_and_shape(info, source)
-    if distance is None:
+    meanshape, camera = _camera_and_shape(info, source)
+    if camera["distance"] is None:
         raise TrainError(f"{info.path}: the manifest gives no camera distance "
                          "(spec.camera.distance); an image-only dataset needs --init CKPT")
-    if el_range is None:
-        raise TrainError(f"{info.path}: the manifest gives no elevation range "
-                         "(spec.camera.elevation_min_deg, elevation_max_deg)")
+    for key, what in (("fov_deg", "field of view (spec.camera.fov_deg)"),
+                      ("elevation_min_deg", "elevation range (spec.camera.elevation_*_deg)")):
+        if camera.get(key) is None:
+            raise TrainError(f"{info.path}: the manifest gives no {what}")
+    camera = RunCamera.from_dict(camera, origin=f"{info.path}: the run's camera")
     _check_sizes(info, cfg, meanshape)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed & 0xFFFFFFFF)
@@ -224,7 +230,7 @@ def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:
     if cfg.supervision == "voxels" and not (train_set.has_voxels and train_set.has_pose):
         raise TrainError(f"{info.path}: supervision = \"voxels\" needs a dataset with voxels "
                          "and cameras; this one has masks only")
-    return RunData(info, train_set, val_set, meanshape, el_range, float(distance))
+    return RunData(info, train_set, val_set, meanshape, camera)
 
 
 # --------------------------------------------------------------------------- optimiser
@@ -314,12 +320,14 @@ class Training:
     """One run while it trains: the model, optimiser, sampler and history,
     the step loop, validation, logs and checkpoints."""
 
-    def __init__(self, cfg: TrainConfig, data: RunData, out_dir: Path, device, meta: dict,
-                 init_ckpt=None, rank=0, world=1):
-        self.cfg, self.data, self.out_dir, self.dev, self.meta = cfg, data, out_dir, device, meta
+    def __init__(self, record: RunRecord, data: RunData, out_dir: Path, device, init_ckpt=None,
+                 rank=0, world=1):
+        cfg = record.config
+        self.record, self.cfg, self.data, self.out_dir, self.dev = record, cfg, data, out_dir, device
+        self.distance = record.camera.distance
         self.rank, self.world = rank, world
-        self.model = build_model(cfg.model, data.meanshape, data.elevation_range,
-                                 data.info.image_size).to(device)
+        self.model = build_model(cfg.model, record.meanshape, record.camera.elevation_range,
+                                 record.camera.image_size).to(device)
         if init_ckpt is not None:
             self.model.load_state_dict(init_ckpt["model"])
         self.opt, self.sched = make_optimiser(self.model, cfg)
@@ -334,9 +342,6 @@ class Training:
     def restore(self, ckpt):
         """Continue from a checkpoint: weights, optimiser, schedule, sampler,
         history, random states."""
-        if any("name" not in g for g in ckpt["optimizer"]["param_groups"]):
-            raise TrainError("the checkpoint was written by an older s3d (its optimiser's "
-                             "parameter groups have no names); start a new run")
         self.model.load_state_dict(ckpt["model"])
         self.opt.load_state_dict(ckpt["optimizer"])
         self.sched.load_state_dict(ckpt["scheduler"])
@@ -353,8 +358,8 @@ class Training:
             return
         with atomic_file(self.out_dir / CHECKPOINT) as f:
             torch.save({
-                "format": CHECKPOINT_FORMAT, "step": self.step, "config": self.cfg.to_dict(),
-                "meta": self.meta, "model": self.model.state_dict(),
+                "format": CHECKPOINT_FORMAT, "step": self.step, "run": self.record.to_dict(),
+                "model": self.model.state_dict(),
                 "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
                 "sampler": self.sampler.state_dict(), "history": self.hist.state_dict(),
                 "rng": _rng_state(self.dev)}, f)
@@ -368,7 +373,7 @@ class Training:
             idx = idx[self.rank::self.world]
         batch = self.data.train.batch(idx, self.dev, cfg.data.silhouette_size)
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.use_amp):
-            loss, parts = self.loss_fn(self.model, batch, cfg, stage, self.data.distance)
+            loss, parts = self.loss_fn(self.model, batch, cfg, stage, self.distance)
         loss_value = float(loss.detach())
         if not math.isfinite(loss_value):
             raise TrainError(f"step {self.step + 1}: the loss is {loss_value}; lower the "
@@ -392,7 +397,7 @@ class Training:
         self.consistent = True
         return loss_value, parts, lrs
 
-    def record(self, stage, loss_value, parts, lrs, elapsed, steps_done) -> dict:
+    def log_line(self, stage, loss_value, parts, lrs, elapsed, steps_done) -> dict:
         """The metrics.jsonl line of a step."""
         az = parts.pop("azimuth")
         return {"step": self.step, "loss": loss_value, "stage": stage, "lr": lrs["encoder"],
@@ -404,14 +409,14 @@ class Training:
     def validate(self, record: dict, bar) -> dict:
         """Validate, add the results and new collapse warnings to ``record``,
         draw the picture; returns the metrics."""
-        val = validate(self.model, self.data.val, self.cfg, self.data.distance, self.dev)
+        val = validate(self.model, self.data.val, self.cfg, self.distance, self.dev)
         record.update({f"val_{k}": v for k, v in val.items()})
         new = check_collapse(self.hist, val, self.step, self.cfg)
         record["warnings"] = new
         if self.rank == 0:
             for w in new:
                 bar.write(f"s3d-train: warning: {w}", file=sys.stderr)
-            validation_picture(self.model, self.data.val, self.data.distance,
+            validation_picture(self.model, self.data.val, self.distance,
                                self.out_dir / "val" / f"step-{self.step:07d}.png", device=self.dev)
         return val
 
@@ -444,8 +449,8 @@ class Training:
                 validate_now = self.data.val is not None and (step % cfg.val_every == 0
                                                               or step == cfg.steps)
                 if step % cfg.log_every == 0 or step == cfg.steps or validate_now:
-                    record = self.record(stage, loss_value, parts, lrs, time.time() - t0,
-                                         step - step0)
+                    record = self.log_line(stage, loss_value, parts, lrs, time.time() - t0,
+                                           step - step0)
                 if validate_now:
                     last_val = self.validate(record, bar)
                     if record["warnings"] and cfg.stop_on_collapse:
@@ -537,29 +542,26 @@ def train(data_dir, out_dir, config=None, *, steps=None, resume=False, device="c
     out_dir = Path(out_dir)
     cfg, ckpt, init_ckpt = resolve_config(out_dir, config, steps, resume, seed, init,
                                           log if rank == 0 else None)
-    init = ckpt["meta"].get("init") if ckpt is not None else init
+    init = ckpt["run"].init if ckpt is not None else init
     t_load = time.time()
     data = load_data(data_dir, cfg, ckpt, init_ckpt)
-    training = Training(cfg, data, out_dir, dev, init_ckpt=init_ckpt, rank=rank, world=world,
-                        meta={"manifest_sha256": data.info.manifest_sha256,
-                              "dataset": str(data.info.path.resolve()),
-                              "category": data.info.category, "distance": data.distance,
-                              "elevation_range": [float(x) for x in data.elevation_range],
-                              "image_size": data.info.image_size,
-                              "init": str(init) if init is not None else None,
-                              "versions": package_versions(RUN_PACKAGES)})
+    record = RunRecord(camera=data.camera, config=cfg, meanshape=data.meanshape,
+                       category=data.info.category, dataset=str(data.info.path.resolve()),
+                       manifest_sha256=data.info.manifest_sha256,
+                       init=str(init) if init is not None else None,
+                       versions=package_versions(RUN_PACKAGES))
+    training = Training(record, data, out_dir, dev, init_ckpt=init_ckpt, rank=rank, world=world)
     if ckpt is not None:
         training.restore(ckpt)
     if world > 1:  # every rank has checked --out before rank 0 writes into it
         torch.distributed.barrier()
     if rank == 0:
-        m = training.meta
         _start_run_dir(training, ckpt is not None, {
-            "dataset": m["dataset"], "category": m["category"],
-            "manifest_sha256": m["manifest_sha256"], "init": m["init"] or "",
+            "dataset": record.dataset, "category": record.category,
+            "manifest_sha256": record.manifest_sha256, "init": record.init or "",
             "device": str(dev), "world_size": world,
             "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "versions": m["versions"]})
+            "versions": record.versions})
         _announce(training, ckpt is not None, time.time() - t_load, log)
     status, last_val, loss, seconds, done = training.loop(progress, stop_after)
     summary = {"status": status, "step": training.step, "steps": cfg.steps, "config": cfg.name,

@@ -23,9 +23,9 @@ from s3d_data.files import atomic_write_png
 from . import metrics as M
 from .config import TrainConfig
 from .data import ViewSet, batches, dataset_info, load_views
-from .network import S3DNet
+from .network import CHOICES, S3DNet
 from .projection import camera_translation, project_silhouette, rotation_from_angles
-from .run import load_checkpoint, model_from_checkpoint
+from .run import load_run
 
 FIXED_VIEW = (45.0, 25.0)
 """(azimuth, elevation) degrees of the validation picture's last column."""
@@ -35,22 +35,11 @@ VAL_BATCH = 64
 @torch.no_grad()
 def _batch_metrics(model: S3DNet, b, distance, size, samples, ths, baseline, acc):
     """Add one batch's per-view values to the lists of ``acc``."""
-    code = model.encode(b["rgb"]).float()
-    pose = model.pose(code)
-    V = model.compose(model.residual(code)).float()
+    out = model.infer(b["rgb"], b["mask"], b["K"], distance, size, samples, choices=CHOICES)
+    pose, V, sel = out.hypotheses, out.voxels, out.pose()
+    by_selector, by_silhouette, by_meanshape = (out.pose(c) for c in CHOICES)
     n, m = pose["azimuth"].shape
     ms = model.meanshape.float().expand(n, -1, -1, -1)
-    by_selector = model.select(pose)
-    by_silhouette, by_meanshape = by_selector, by_selector
-    if m > 1:
-        by_silhouette = model.select(pose, model.select_by_silhouette(
-            pose, V, b["mask"], b["K"], distance, size, samples, shape="predicted"))
-        by_meanshape = model.select(pose, model.select_by_silhouette(
-            pose, V, b["mask"], b["K"], distance, size, samples, shape="meanshape"))
-    if model.cfg.pose_select == "selector":
-        sel = by_selector
-    else:
-        sel = by_meanshape if model.cfg.pose_select_shape == "meanshape" else by_silhouette
     sil = project_silhouette(V, b["K"], sel["R"], camera_translation(n, distance, V.device),
                              size, samples)
     acc["sil_iou"].append(M.soft_iou(sil, b["mask"]))
@@ -158,16 +147,15 @@ def validate_run(run, split="val", views_per_instance=24, max_models=0, threshol
     (``iou_best_threshold``) and pass it for the test split.
     ``pose_select`` / ``pose_select_shape`` override the run's test-time
     choice (``[model]``; they do not change training)."""
-    ckpt = load_checkpoint(run)
-    model = model_from_checkpoint(ckpt, device)
+    ckpt, record, model = load_run(run, device)
     change = {k: v for k, v in (("pose_select", pose_select),
                                 ("pose_select_shape", pose_select_shape)) if v is not None}
     if change:
         model.cfg = model.cfg.replace(**change)
-    cfg = TrainConfig.from_dict(ckpt["config"], origin="checkpoint config")
-    info = dataset_info(data_dir or ckpt["meta"]["dataset"], require_meanshape=False)
+    info = dataset_info(data_dir or record.dataset, require_meanshape=False)
     views = load_views(info, split, views_per_instance, 0, max_models)
-    out = validate(model, views, cfg, ckpt["meta"]["distance"], device, threshold=threshold)
+    out = validate(model, views, record.config, record.camera.distance, device,
+                   threshold=threshold)
     out.update(views=len(views), models=len(views.model_ids), split=split,
                step=int(ckpt["step"]))
     return out

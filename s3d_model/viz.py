@@ -326,7 +326,7 @@ def histogram_plot(series, edges, title, xlabel, ylabel="views", vlines=(), xtic
     return c.image()
 
 
-def elevation_histogram(el_pred, el_gt, elevation_range=(0.0, 40.0)):
+def elevation_histogram(el_pred, el_gt, elevation_range):
     lo, hi = float(elevation_range[0]), float(elevation_range[1])
     pad = max(1.0, 0.1 * (hi - lo))
     edges = np.linspace(lo - pad, hi + pad, 13)

@@ -12,8 +12,9 @@ What counts as the same:
   values, leaving out the wall-clock and creation-time fields;
 - ``config.toml`` of a run: the same lines but for ``started =``;
 - ``*.md``: the same text once wall times ("12.3 s", "1 min 02 s") are masked;
-- ``checkpoint.pt``: the same step and the same weights, tensor by tensor
-  (the rest holds optimiser, random and provenance state);
+- ``checkpoint.pt``: the same step and the same weights, tensor by tensor,
+  the mean shape and elevation range included wherever the format keeps
+  them (the rest holds optimiser, random and provenance state);
 - ``times.json`` / ``times.txt``: skipped (wall seconds); everything else
   (shards, meanshape.npy, PNGs, npz, meshes): the same bytes.
 
@@ -63,13 +64,27 @@ def _diff_json(a, b, where=""):
     return None if a == b else f"{where}: {a!r} vs {b!r}"
 
 
+def _weights(ckpt):
+    """The network's tensors of a checkpoint: its state dict and, since
+    checkpoint format /2, the buffers its run record holds instead."""
+    import torch  # only for runs: datasets compare without it
+    weights = dict(ckpt["model"])
+    run = ckpt.get("run")
+    if isinstance(run, dict):
+        cam = run["camera"]
+        weights.setdefault("meanshape", torch.as_tensor(run["meanshape"]))
+        weights.setdefault("elevation_range", torch.tensor([cam["elevation_min_deg"],
+                                                            cam["elevation_max_deg"]]))
+    return weights
+
+
 def _compare_checkpoints(a: Path, b: Path):
     import torch  # only for runs: datasets compare without it
     ca = torch.load(a, map_location="cpu", weights_only=False)
     cb = torch.load(b, map_location="cpu", weights_only=False)
     if ca.get("step") != cb.get("step"):
         return f"step {ca.get('step')} vs {cb.get('step')}"
-    wa, wb = ca["model"], cb["model"]
+    wa, wb = _weights(ca), _weights(cb)
     if set(wa) != set(wb):
         return f"weights {sorted(set(wa) ^ set(wb))} in one only"
     for k in wa:

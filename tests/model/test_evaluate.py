@@ -47,8 +47,11 @@ def report_dir(smoke_run, mug_dataset, tmp_path_factory):
     return out
 
 
-def test_report_has_the_protocols_numbers(report_dir, mug_dataset):
+def test_report_has_the_protocols_numbers(report_dir, mug_dataset, smoke_run):
     rep = json.loads((report_dir / "report.json").read_text())
+    # the threshold chosen on val goes with the run, though the report went elsewhere
+    stored = json.loads((smoke_run / "threshold.json").read_text())
+    assert stored["threshold"] == rep["iou_threshold"] and stored["chosen_on"] == "val"
     assert REPORT_KEYS <= rep.keys()
     manifest = json.loads((mug_dataset / "manifest.json").read_text())
     assert rep["n_instances"] == manifest["counts"]["test"]

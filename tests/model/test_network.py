@@ -8,7 +8,12 @@ import torch
 
 from s3d_data import cameras
 from s3d_model.config import ModelConfig, preset
-from s3d_model.network import build_model, decoder_resolution
+from s3d_model import network
+from s3d_model.network import CHOICES, decoder_resolution
+
+
+def build_model(cfg, meanshape, elevation_range=(0.0, 40.0), image_size=64):
+    return network.build_model(cfg, meanshape, elevation_range, image_size)
 
 
 def _meanshape(n=32):
@@ -104,7 +109,7 @@ def _asymmetric_shape(n=32):
     return v
 
 
-def test_select_by_silhouette_picks_the_hypothesis_that_matches_the_mask():
+def test_the_test_time_choice_picks_the_hypothesis_that_matches_the_mask():
     from s3d_model.projection import extrinsics, intrinsics, project_silhouette
 
     cfg = ModelConfig(width=0.125, pose_hypotheses=6, pose_select="silhouette")
@@ -120,19 +125,26 @@ def test_select_by_silhouette_picks_the_hypothesis_that_matches_the_mask():
                         [0.0, 60.0, 120.0, 180.0, 200.0, 300.0 - 60.0],
                         [300.0, 0.0, 60.0, 120.0, 180.0, 240.0]])
     from s3d_model.projection import rotation_from_angles
-    pose = {"azimuth": hyp, "elevation": torch.full((3, 6), 20.0),
+    rad = torch.deg2rad(hyp)
+    pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": hyp,
+            "elevation": torch.full((3, 6), 20.0),
             "R": rotation_from_angles(hyp, torch.full((3, 6), 20.0)), "logits": torch.zeros(3, 6)}
-    index = model.select_by_silhouette(pose, V, mask, K, 2.0, size=32, depth_samples=32)
-    assert index.tolist() == [1, 4, 0]
-    # the model's mean shape is the same shape here: projecting it instead of V agrees,
-    # and an empty V would not
-    assert model.select_by_silhouette(pose, torch.zeros_like(V), mask, K, 2.0,
-                                      shape="meanshape").tolist() == [1, 4, 0]
-    assert torch.equal(model.choose(pose, V, mask, K, 2.0)["azimuth"], true_az)
+    errors = network.silhouette_errors(V, K, pose["R"], 2.0, mask, 32, 32)
+    assert errors.shape == (3, 6) and errors.argmin(1).tolist() == [1, 4, 0]
+    # the one inference path, with these hypotheses: the mean shape is the same shape
+    # here, so its re-projection agrees; the selector's logits choose slot 0
+    model.pose = lambda code: pose
+    out = model.infer(_images(3), mask, K, 2.0, 32, 32, choices=CHOICES)
+    assert out.chosen == "silhouette" and torch.equal(out.pose()["azimuth"], true_az)
+    assert torch.equal(out.pose("silhouette_meanshape")["azimuth"], true_az)
+    assert out.pose("selector")["azimuth"].tolist() == [90.0, 0.0, 300.0]
+    assert out.voxels.shape == (3, 32, 32, 32) and out.hypotheses is pose
     # without the mask (or with pose_select = "selector") the logits choose
-    assert model.choose(pose, V)["azimuth"].tolist() == [90.0, 0.0, 300.0]
-    out = model(_images(3), mask=mask, K=K, distance=2.0)
-    assert out["azimuth"].shape == (3,)
+    plain = model.infer(_images(3))
+    assert plain.chosen == "selector" and set(plain.choices) == {"selector"}
+    assert model(_images(3))["azimuth"].tolist() == [90.0, 0.0, 300.0]
+    with pytest.raises(ValueError, match="size and depth_samples"):
+        model.infer(_images(3), mask, K, 2.0)
 
 
 def test_without_the_mean_shape_the_decoder_predicts_the_whole_grid():

@@ -80,7 +80,9 @@ def test_predict_from_a_rendered_view(smoke_run, views, tmp_path):
     pts_lines = (out / "points.ply").read_text().splitlines()
     start = pts_lines.index("end_header") + 1
     pts = np.array([[float(x) for x in ln.split()] for ln in pts_lines[start:]])
-    assert pts.shape == (4096, 3) and np.abs(pts).max() <= 0.05 + 1e-6
+    # (below 0.5 the surface may reach half a cell beyond the cube's faces)
+    half = 0.5 if pose["threshold"] >= 0.5 else 0.5 + 0.5 / 32
+    assert pts.shape == (4096, 3) and np.abs(pts).max() <= 0.1 * half + 1e-6
     with Image.open(out / "preview.png") as im:
         assert im.size[0] >= 5 * 128
     assert not list(tmp_path.glob(".*tmp*"))

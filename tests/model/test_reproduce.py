@@ -102,7 +102,7 @@ def test_protocol_end_to_end_then_resumed(mug_dataset, tmp_path):
     assert all(times2[f"mug/{m}/train"] == times[f"mug/{m}/train"] for m in methods)
     assert again["markdown"].split("### Runs")[0] == text.split("### Runs")[0]
     ck = load_checkpoint(out / "runs" / "mug-no-meanshape" / "checkpoint.pt")
-    assert ck["config"]["model"]["shape_prior"] == "none"
+    assert ck["run"].config.model.shape_prior == "none"
 
     # Another --limit into the same OUT: a message, and the dataset kept as it was.
     manifest = (out / "data" / "mug" / "manifest.json").read_bytes()

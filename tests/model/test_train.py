@@ -50,7 +50,8 @@ def test_smoke_run_end_to_end(mug_dataset, tmp_path):
     assert w == 4 * 64 and h % 64 == 0 and 64 <= h <= 8 * 64
     ckpt = load_checkpoint(run)
     assert ckpt["step"] == cfg.steps
-    assert {"model", "optimizer", "scheduler", "sampler", "rng", "config", "history"} <= ckpt.keys()
+    assert {"model", "optimizer", "scheduler", "sampler", "rng", "run", "history"} <= ckpt.keys()
+    assert ckpt["run"].config == cfg and ckpt["run"].camera.fov_deg == 52.0
     model = model_from_checkpoint(ckpt)
     assert model(torch.zeros(1, 64, 64, 3, dtype=torch.uint8))["voxels"].shape == (1, 32, 32, 32)
     summary = json.loads((run / "summary.json").read_text())
@@ -164,9 +165,9 @@ def test_init_fine_tunes_on_an_image_only_dataset(mug_dataset, image_only_datase
     lines = _metrics(tmp_path / "ft")
     assert "val_sil_iou" in lines[-1] and "val_pose_err_deg" not in lines[-1]
     ckpt = load_checkpoint(tmp_path / "ft")
-    assert ckpt["meta"]["init"] == str(base) and ckpt["meta"]["distance"] == 2.0
-    before = load_checkpoint(base)["model"]
-    assert torch.equal(before["meanshape"], ckpt["model"]["meanshape"])
+    record = ckpt["run"]
+    assert record.init == str(base) and record.camera.distance == 2.0
+    np.testing.assert_array_equal(load_checkpoint(base)["run"].meanshape, record.meanshape)
     # without --init an image-only set cannot be trained (no mean shape, no distance)
     code, out = _cli(image_only_dataset, "--out", tmp_path / "ft2", "--config", "smoke", "--quiet")
     assert code == 2 and "--init" in out, out
