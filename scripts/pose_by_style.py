@@ -3,8 +3,8 @@
     .venv/bin/python scripts/pose_by_style.py DATASET_DIR RUN_EVAL_DIR [RUN_EVAL_DIR ...] [--key back]
 
 Groups the test views of each run by one key of the models' generator
-parameters (meta.json ``params``, e.g. a chair's ``back`` style, where
-"none" is a stool) and prints their count, median error and Acc pi/6.
+parameters (meta.json ``params``, e.g. a chair's ``back`` style; before
+stools became their own category, "none" was a stool) and prints their count, median error and Acc pi/6.
 """
 import argparse
 from collections import defaultdict

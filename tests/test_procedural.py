@@ -1,5 +1,5 @@
-"""Procedural catalogue: determinism, styles, orientation, closed parts,
-variety and export (issue 3)."""
+"""Procedural catalogue: determinism, styles, orientation (the object
+frame: y up, front -z), closed parts, variety, overrides and export."""
 
 from __future__ import annotations
 
@@ -14,16 +14,17 @@ import trimesh
 
 from s3d_data import procedural as P
 from s3d_data.frame import normalize
-from s3d_data.procedural import airplane, car, chair, mug, table
+from s3d_data.procedural import airplane, car, chair, mug, stool, table
 from s3d_data.voxelize import voxelize
 
 ROOT = Path(__file__).resolve().parents[1]
-CATEGORIES = ("mug", "chair", "airplane", "table", "car")
+CATEGORIES = ("mug", "chair", "stool", "airplane", "table", "car")
 # Per category: params key -> the module's tuple of style names.
 STYLES = {
     "mug": {"body": mug.BODY_STYLES, "handle": mug.HANDLE_STYLES},
     "chair": {"base": chair.BASE_STYLES, "back": chair.BACK_STYLES, "arms": chair.ARM_STYLES,
               "seat": chair.SEAT_STYLES},
+    "stool": {"base": stool.BASE_STYLES, "seat": stool.SEAT_STYLES},
     "airplane": {"wing": airplane.WING_STYLES, "engines": airplane.ENGINE_STYLES,
                  "tail": airplane.TAIL_STYLES},
     "table": {"top": table.TOP_STYLES, "base": table.BASE_STYLES, "shelf": table.SHELF_STYLES},
@@ -124,11 +125,10 @@ def test_every_style_reachable(category):
 
 
 def test_style_combinations():
-    # Stools have no back and no arms; pickups are the only cars with a bed.
+    # Every chair has a back, no stool has one; pickups are the only cars with a bed.
     for i in range(60):
-        p = model("chair", i)[1]
-        if p["back"] == "none":
-            assert p["arms"] == "none"
+        assert "back" in model("chair", i)[1]["parts"]
+        assert set(model("stool", i)[1]["parts"]) == {"seat", "base"}
         q = model("car", i)[1]
         assert ("bed_height" in q) == (q["body"] == "pickup")
 
@@ -169,12 +169,9 @@ def test_chair_orientation():
         assert role_faces(mesh, p, "seat")[..., 1].max() == pytest.approx(p["seat_height"])
         assert mesh.vertices[:, 1].min() == pytest.approx(base_y.min())
         assert abs(mesh.vertices[:, 1].min()) < 0.02  # stands on the floor y = 0
-        if p["back"] != "none":
-            back = role_centroid(mesh, p, "back")
-            assert back[2] < seat[2]           # back on -z, front +z
-            assert back[1] > seat[1]           # back above the seat
-        else:
-            assert "back" not in p["parts"]
+        back = role_centroid(mesh, p, "back")
+        assert back[2] > seat[2]           # back on +z, the front on -z
+        assert back[1] > seat[1]           # back above the seat
         if p["arms"] != "none":
             arms = role_faces(mesh, p, "arms")
             assert arms[..., 0].max() > 0 > arms[..., 0].min()
@@ -189,10 +186,10 @@ def test_airplane_orientation():
         assert np.ptp(mesh.vertices[:, 0]) == pytest.approx(p["wingspan"], rel=0.01)
         fus = role_faces(mesh, p, "fuselage").reshape(-1, 3)
         assert np.ptp(fus[:, 2]) == pytest.approx(p["fuselage_length"])  # fuselage along z
-        nose = fus[np.argmax(fus[:, 2])]
-        assert abs(nose[0]) < 1e-9                          # a pointed nose on +z
+        nose = fus[np.argmin(fus[:, 2])]
+        assert abs(nose[0]) < 1e-9                          # a pointed nose on -z
         tail = role_faces(mesh, p, "tail").reshape(-1, 3)
-        assert tail[:, 2].mean() < wings[..., 2].mean()     # tail behind the wing
+        assert tail[:, 2].mean() > wings[..., 2].mean()     # tail behind the wing (+z)
         assert tail[:, 1].max() > fus[:, 1].max()           # fin points up (+y)
         assert mesh.vertices[:, 0].max() == pytest.approx(-mesh.vertices[:, 0].min())
 
@@ -209,6 +206,23 @@ def test_table_orientation():
         assert abs(mesh.vertices[:, 1].min()) < 0.02
         if p["top"] == "rectangular":
             assert np.ptp(top[..., 0]) > np.ptp(top[..., 2])  # long side along x
+        if p.get("back_panel"):
+            assert base[..., 2].mean() > 0.01                 # the back panel on +z
+
+
+def test_stool_orientation():
+    for i in range(30):
+        mesh, p = model("stool", i)
+        v = mesh.vertices
+        seat = role_faces(mesh, p, "seat")
+        assert seat[..., 1].max() == pytest.approx(p["seat_height"]) == pytest.approx(v[:, 1].max())
+        assert abs(v[:, 1].min()) < 0.02                       # stands on the floor y = 0
+        assert np.abs(seat.reshape(-1, 3).mean(axis=0)[[0, 2]]).max() < 1e-6  # seat on the y axis
+        if p["base"] == "three_legs":
+            feet = role_faces(mesh, p, "base").reshape(-1, 3)
+            feet = feet[feet[:, 1] < 1e-6]
+            front = feet[np.argmin(feet[:, 2])]
+            assert abs(front[0]) < 0.06 and front[2] < -0.05   # a leg at the front, -z
 
 
 def test_car_orientation():
@@ -220,7 +234,7 @@ def test_car_orientation():
         assert abs(v[:, 1].min()) < 1e-9                     # wheels on y = 0
         head = role_centroid(mesh, p, "headlights")
         tail = role_centroid(mesh, p, "taillights")
-        assert head[2] > 0 > tail[2]                         # front towards +z
+        assert head[2] < 0 < tail[2]                         # front towards -z
         cabin = role_centroid(mesh, p, "cabin")
         assert cabin[1] > role_centroid(mesh, p, "body")[1] > 0  # y up
         assert v[:, 0].max() == pytest.approx(-v[:, 0].min())  # mirror-symmetric in x
@@ -261,6 +275,64 @@ def test_variety(category):
     assert (iou[iu] < 1.0).all()
     hashes = {digest(model(category, i)[0]) for i in range(N_VARIETY)}
     assert len(hashes) == N_VARIETY
+
+
+# ---------------------------------------------------------------- overrides
+
+def test_mug_overrides_replace_drawn_values():
+    rng = lambda: np.random.default_rng(7)  # noqa: E731
+    plain, p0 = mug.generate(rng())
+    same, p1 = mug.generate(rng(), overrides={})
+    assert digest(plain) == digest(same) and p0 == p1
+    tall, p2 = mug.generate(rng(), overrides={"height": 3.0, "radius": 0.3, "body": "straight"})
+    assert p2["height"] == 3.0 and p2["radius"] == 0.3 and p2["body"] == "straight"
+    assert np.ptp(tall.vertices[:, 1]) == pytest.approx(3.0)
+    # Values drawn as fractions follow: the handle's ends scale with the height.
+    assert p2["handle_top"] / 3.0 == pytest.approx(p0["handle_top"] / p0["height"])
+    assert p2["handle_reach"] / 0.3 == pytest.approx(p0["handle_reach"] / p0["radius"])
+    small, p3 = mug.generate(rng(), overrides={"handle_reach": 0.02, "handle_thickness": 0.01})
+    assert p3["handle_reach"] == 0.02 and p3["handle_thickness"] == 0.01
+    assert small.vertices[:, 0].max() < plain.vertices[:, 0].max()
+    for part in small.split(only_watertight=False):
+        assert part.is_watertight and part.volume > 0
+
+
+@pytest.mark.parametrize("overrides, words", [
+    ({"heigth": 1.0}, "unknown override 'heigth'"),
+    ({"height": "tall"}, "expected a number"),
+    ({"height": True}, "expected a number"),
+    ({"height": -1.0}, "out of range"),
+    ({"radius": float("nan")}, "out of range"),
+    ({"body": "cone"}, "allowed values are"),
+    ({"wall": 0.4, "radius": 0.4}, "thicker than half the radius"),
+    ({"handle_top": 0.2, "handle_bottom": 0.5}, "handle's ends"),
+    ({"taper": 0.5, "body": "straight"}, "taper not used by this model"),
+])
+def test_mug_overrides_refused(overrides, words):
+    with pytest.raises(ValueError, match=words):
+        mug.generate(np.random.default_rng(0), overrides=overrides)
+
+
+def test_chair_overrides_replace_drawn_values():
+    rng = lambda: np.random.default_rng(11)  # noqa: E731
+    plain, p0 = chair.generate(rng())
+    assert digest(chair.generate(rng(), overrides={})[0]) == digest(plain)
+    bench, p1 = chair.generate(rng(), overrides={"seat_width": 1.6, "seat": "square",
+                                                 "back_height": 1.1, "arms": "none"})
+    assert p1["seat_width"] == 1.6 and p1["back_height"] == 1.1
+    assert np.ptp(bench.vertices[:, 0]) == pytest.approx(1.6, abs=0.02)
+    assert bench.vertices[:, 1].max() > p1["seat_height"] + 1.0
+    assert p1["back_width"] / 1.6 == pytest.approx(p0["back_width"] / p0["seat_width"])
+    back = role_centroid(bench, p1, "back")
+    assert back[2] > role_centroid(bench, p1, "seat")[2]  # still facing -z
+    for part in bench.split(only_watertight=False):
+        assert part.is_watertight and part.volume > 0
+    with pytest.raises(ValueError, match="allowed values are 'solid', 'slatted'"):
+        chair.generate(rng(), overrides={"back": "none"})
+    with pytest.raises(ValueError, match="seat_depth not used"):
+        chair.generate(rng(), overrides={"seat": "round", "seat_depth": 0.5})
+    with pytest.raises(ValueError, match="seat_thickness"):
+        chair.generate(rng(), overrides={"seat_height": 0.1, "seat_thickness": 0.2})
 
 
 # ---------------------------------------------------------------- export

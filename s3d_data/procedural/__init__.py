@@ -1,8 +1,11 @@
 """Procedural model catalogue: one module per category, each with
-``generate(rng) -> (trimesh.Trimesh, params)`` in its canonical frame (y up).
+``generate(rng) -> (trimesh.Trimesh, params)`` in the object frame of
+CONVENTIONS (y up, front -z; a category without a front has one fixed by
+its generator, e.g. a mug's handle on +x).
 
-Categories: mug, chair, airplane, table, car (see each module's docstring for
-its styles and frame).  Each module lists its style names in module-level
+Categories: mug, chair, stool, airplane, table, car (see each module's
+docstring for its styles and front; mug and chair also take overrides of
+their drawn proportions).  Each module lists its style names in module-level
 tuples and records the drawn styles in ``params``; every model is built from
 closed parts (``geometry``) with per-part face colours.
 """
@@ -17,11 +20,12 @@ import numpy as np
 from ..cameras import stable_hash
 from ..files import atomic_write_bytes
 from ..frame import normalize as prepare
-from . import airplane, car, chair, mug, table
+from . import airplane, car, chair, mug, stool, table
 
 GENERATORS = {
     "mug": mug.generate,
     "chair": chair.generate,
+    "stool": stool.generate,
     "airplane": airplane.generate,
     "table": table.generate,
     "car": car.generate,
@@ -74,10 +78,10 @@ def export(category: str, count: int, out_dir, seed: int = 0, fmt: str = "obj", 
     with per-vertex colours.  Each file is written to a temporary name and
     renamed when complete, so ``out_dir`` never holds a half-written mesh
     under its final name.  With ``normalize`` (the default) the meshes are
-    prepared as the datasets use them (CONVENTIONS: centred, longest side 1,
-    y up); otherwise they keep the generator's units.  Returns the list of
-    mesh paths (pathlib.Path), in index order; for ``obj`` each has a
-    ``.mtl`` beside it.
+    prepared as the datasets use them (CONVENTIONS: centred, longest side 1);
+    otherwise they keep the generator's units.  Either way they are in the
+    object frame (y up, front -z).  Returns the list of mesh paths
+    (pathlib.Path), in index order; for ``obj`` each has a ``.mtl`` beside it.
     """
     if category not in GENERATORS:
         raise ValueError(f"unknown procedural category {category!r}; "
@@ -94,14 +98,22 @@ def export(category: str, count: int, out_dir, seed: int = 0, fmt: str = "obj", 
         mesh, _ = generate(category, seed, index)
         if normalize:
             mesh = prepare(mesh)[0]
-        if fmt == "obj":
-            obj, mtl = _obj_text(mesh, mid)
-            atomic_write_bytes(out / f"{mid}.mtl", mtl.encode())
-            atomic_write_bytes(out / f"{mid}.obj", obj.encode())
-        else:
-            atomic_write_bytes(out / f"{mid}.{fmt}", mesh.export(file_type=fmt))
-        paths.append(out / f"{mid}.{fmt}")
+        paths.append(write_mesh(mesh, out, mid, fmt))
     return paths
+
+
+def write_mesh(mesh, out_dir, name: str, fmt: str = "obj") -> Path:
+    """Write ``mesh`` (with face colours) as ``out_dir/<name>.<fmt>`` (an
+    ``obj`` with its ``.mtl``), each file under a temporary name until
+    complete, as :func:`export` does; returns the mesh's path."""
+    out = Path(out_dir)
+    if fmt == "obj":
+        obj, mtl = _obj_text(mesh, name)
+        atomic_write_bytes(out / f"{name}.mtl", mtl.encode())
+        atomic_write_bytes(out / f"{name}.obj", obj.encode())
+    else:
+        atomic_write_bytes(out / f"{name}.{fmt}", mesh.export(file_type=fmt))
+    return out / f"{name}.{fmt}"
 
 
 def _obj_text(mesh, name):
@@ -111,7 +123,7 @@ def _obj_text(mesh, name):
     inverse = inverse.reshape(-1)
     order = np.argsort(first)  # materials in order of first use
     mtl = [f"# {name}: s3d procedural model\n"]
-    obj = [f"# {name}: s3d procedural model (y up)\n", f"mtllib {name}.mtl\n"]
+    obj = [f"# {name}: s3d procedural model (y up, front -z)\n", f"mtllib {name}.mtl\n"]
     obj.extend(f"v {x:.7f} {y:.7f} {z:.7f}\n" for x, y, z in np.asarray(mesh.vertices))
     faces = np.asarray(mesh.faces) + 1
     for m, u in enumerate(order):

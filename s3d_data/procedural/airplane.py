@@ -6,18 +6,20 @@ wings (one or two per side) or pods on the rear fuselage; a conventional tail
 Fuselage length and radius, wingspan, chord, taper, sweep, dihedral, wing
 height and position vary continuously within a style.
 
-Canonical frame: fuselage along z with the nose towards +z, wings spanning
-x, y up (the fin points up); the airplane is mirror-symmetric in x.  Every
-part is closed and parts overlap (the wing passes through the fuselage, the
-fin's root is inside it, pylons reach into wing and pod), so the airplane is
-one connected solid.
+Canonical frame (CONVENTIONS): fuselage along z with the nose towards -z
+(the front), wings spanning x, y up (the fin points up); the airplane is
+mirror-symmetric in x.  (The recipe builds it nose to +z and turns it,
+:func:`geometry.turn_to_front`.)  Every part is closed and parts overlap
+(the wing passes through the fuselage, the fin's root is inside it, pylons
+reach into wing and pod), so the airplane is one connected solid.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .geometry import airfoil, assemble, box, ellipse, jitter_color, jsonable, loft, pick
+from .geometry import (airfoil, assemble, box, ellipse, jitter_color, jsonable, loft, pick,
+                       turn_to_front)
 
 WING_STYLES = ("straight", "swept", "delta")
 ENGINE_STYLES = ("none", "under_wing", "rear")
@@ -248,4 +250,4 @@ def generate(rng: np.random.Generator):
 
     mesh, ranges = assemble(parts)
     params["parts"] = ranges
-    return mesh, jsonable(params)
+    return turn_to_front(mesh), jsonable(params)

@@ -12,17 +12,19 @@ reaching the rear), SUV/van (tall, upright, big wheels, high clearance) and
 pickup (cab plus an open bed).  Length, width, height, wheel size, overhangs,
 windshield and rear-window rake vary continuously within a style.
 
-Canonical frame: y up, the wheels standing on y = 0 (the lowest points of
-the car), front towards +z, the car mirror-symmetric in x.  Parts are closed
-and overlap (the wheels reach into the body, the cabin sits in it), so the
-car is one connected solid.
+Canonical frame (CONVENTIONS): y up, the wheels standing on y = 0 (the
+lowest points of the car), front (headlights) towards -z, the car
+mirror-symmetric in x.  (The recipe builds it facing +z and turns it,
+:func:`geometry.turn_to_front`.)  Parts are closed and overlap (the wheels
+reach into the body, the cabin sits in it), so the car is one connected
+solid.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .geometry import assemble, box, cylinder, jitter_color, jsonable, pick, prism
+from .geometry import assemble, box, cylinder, jitter_color, jsonable, pick, prism, turn_to_front
 
 BODY_STYLES = ("sedan", "hatchback", "suv", "pickup")
 
@@ -178,4 +180,4 @@ def generate(rng: np.random.Generator):
     parts.append(("body", box([0, by, zr - 0.05 + depth / 2], [W * 0.96, bh, depth], trim)))
     mesh, ranges = assemble(parts)
     params["parts"] = ranges
-    return mesh, jsonable(params)
+    return turn_to_front(mesh), jsonable(params)

@@ -343,3 +343,77 @@ def jsonable(value):
     if isinstance(value, (float, np.floating)):
         return float(value)
     return value
+
+
+def turn_to_front(mesh):
+    """``mesh`` (in place; returned) turned 180 degrees about the y axis:
+    ``(x, y, z) -> (-x, y, -z)``.  The recipes build a model with its front
+    towards +z; this turns it to face -z, the object frame's front
+    (CONVENTIONS: ShapeNetCore v2's), seen by the az = 180 camera."""
+    mesh.apply_transform(np.diag([-1.0, 1.0, -1.0, 1.0]))
+    return mesh
+
+
+class Draws:
+    """The drawn values of one model, with a caller's overrides.
+
+    ``rng`` draws every value as usual; a value named in ``overrides`` is
+    drawn too (so the other values stay what they would have been) and
+    then replaced by the override.  Values derived from an overridden one
+    follow it (a mug's wall, drawn as a fraction of its radius, scales
+    with an overridden radius).
+
+    allowed: {name: (lo, hi)} for numbers (the generator's units, as in its
+    params) or {name: (style, ...)} for styles.  Unknown names, values of
+    the wrong type or out of range raise ValueError at once; :meth:`finish`
+    raises for overrides the model never used (a taper for a straight body).
+    """
+
+    def __init__(self, rng, overrides, allowed: dict):
+        self.rng = rng
+        self.overrides = dict(overrides or {})
+        self.used = set()
+        for key, value in self.overrides.items():
+            if key not in allowed:
+                raise ValueError(f"unknown override {key!r}; allowed: {', '.join(allowed)}")
+            rule = allowed[key]
+            if isinstance(rule[0], str):
+                if value not in rule:
+                    raise ValueError(f"override {key} = {value!r}: allowed values are "
+                                     f"{', '.join(map(repr, rule))}")
+                continue
+            lo, hi = rule
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer,
+                                                                 np.floating)):
+                raise ValueError(f"override {key} = {value!r}: expected a number")
+            if not np.isfinite(value) or not lo <= value <= hi:
+                raise ValueError(f"override {key} = {value!r} is out of range; "
+                                 f"allowed {lo} <= {key} <= {hi}")
+
+    def value(self, key, drawn):
+        """``drawn``, or the override of ``key``."""
+        if key in self.overrides:
+            self.used.add(key)
+            value = self.overrides[key]
+            return value if isinstance(value, str) else float(value)
+        return drawn
+
+    def uniform(self, key, lo, hi):
+        """rng.uniform(lo, hi), or the override of ``key``."""
+        return self.value(key, self.rng.uniform(lo, hi))
+
+    def pick(self, key, options, weights=None):
+        """:func:`pick` of ``options``, or the override of ``key``."""
+        return self.value(key, pick(self.rng, options, weights))
+
+    def given(self, key) -> bool:
+        """Whether ``key`` is overridden."""
+        return key in self.overrides
+
+    def finish(self, params):
+        """Raise ValueError for overrides this model did not use."""
+        unused = sorted(set(self.overrides) - self.used)
+        if unused:
+            styles = ", ".join(f"{k} {v!r}" for k, v in params.items() if isinstance(v, str))
+            raise ValueError(f"override {', '.join(unused)} not used by this model ({styles}); "
+                             "override the style it belongs to as well")

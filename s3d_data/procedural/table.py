@@ -8,10 +8,12 @@ end, sometimes with a back panel), with or without a lower shelf.  Heights
 run from coffee to dining and bar tables; proportions vary continuously.
 
 Tables are the symmetric case for viewpoint: a rectangular top looks the
-same from front and back.  Canonical frame: y up, floor at y = 0, the long
-side of a rectangular top along x, the "front" (the side without a back
-panel) towards +z.  Every part is closed; parts overlap, so a table is one
-connected solid.
+same from front and back.  Canonical frame (CONVENTIONS): y up, floor at
+y = 0, the long side of a rectangular top along x; a table has hardly a
+front, so the generator fixes one: the side without a back panel faces -z
+(a back panel, where drawn, is on +z).  (The recipe builds it facing +z and
+turns it, :func:`geometry.turn_to_front`.)  Every part is closed; parts
+overlap, so a table is one connected solid.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import (assemble, box, cylinder, jitter_color, jsonable, lathe, pick, post, prism,
-                       rounded_rect)
+                       rounded_rect, turn_to_front)
 
 TOP_STYLES = ("rectangular", "square", "round")
 BASE_STYLES = ("four_legs", "pedestal", "trestle", "panel")
@@ -175,4 +177,4 @@ def generate(rng: np.random.Generator):
         params["shelf_height"] = shelf_y
     mesh, ranges = assemble(parts)
     params["parts"] = ranges
-    return mesh, jsonable(params)
+    return turn_to_front(mesh), jsonable(params)
