@@ -227,6 +227,7 @@ def render_dataset(spec: RenderSpec, out_dir, *, workers: int = 1, backend: str 
     announce: callable taking a line to show before work starts.
     """
     dataset_dir = Path(out_dir) / spec.category
+    spec = sources.pin_orientation(spec)
     refs, description = sources.list_and_describe(spec)
     if announce is not None:
         announce(description)
@@ -318,6 +319,8 @@ def _finish_slot(dataset_dir: Path, spec: RenderSpec, slot: Slot, results, backe
             info["warnings"] = r.warnings
         if r.binvox is not None:
             info["binvox"] = r.binvox
+        if r.frame is not None:
+            info["frame"] = r.frame
         models[r.model_id] = info
     record = {
         "spec_sha256": spec.digest(), "slot": slot.name, "split": slot.split,

@@ -31,19 +31,22 @@ def normalize(mesh: trimesh.Trimesh):
     return out, scale, translation
 
 
-# x_oriented = ROTATION @ x_file, per source kind (docs/SOURCES.md).
+# x_oriented = ROTATION @ x_file, per source kind (docs/SOURCES.md), with
+# the line meta.json records as where the rotation came from.  An
+# orientation file's entry replaces it for its model (s3d_data.orientation).
 FRAMES = {
     # ShapeNetCore v2 model_normalized.obj: up +y, front -z: our frame as is.
-    "shapenet-v2": (np.eye(3), "ShapeNetCore v2: up +y, front -z (our frame); unchanged"),
+    "shapenet-v2": (np.eye(3), "ShapeNetCore v2 default: up +y, front -z (the object frame); "
+                               "unchanged"),
     # ShapeNetCore v1 model.obj: up +y, front +x.  A +90 degree turn about y
     # takes +x to -z: (x, y, z) -> (z, y, -x).
     "shapenet-v1": (np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]),
-                    "ShapeNetCore v1: up +y, front +x; turned +90 deg about y to front -z"),
-    # Plain folders: taken to be y up already (no convention to go by).
-    "folder": (np.eye(3), "folder: taken as y up; unchanged"),
+                    "ShapeNetCore v1 default: up +y, front +x; turned +90 deg about y to front -z"),
+    # Plain folders: no convention to go by; taken as they are.
+    "folder": (np.eye(3), "folder default: taken as y up, front -z; unchanged"),
 }
 
 
 def frame_rotation(source: str) -> np.ndarray:
-    """(3, 3) rotation from a source's file coordinates into our frame."""
+    """(3, 3) default rotation from a source kind's file coordinates into our frame."""
     return FRAMES.get(source, FRAMES["folder"])[0]

@@ -15,7 +15,9 @@ Mesh files (ShapeNet and plain folders, see docs/SOURCES.md) go through:
    mesh; textures (packed into one atlas when there are several), material,
    vertex and face colours are kept; parts without any colour get the
    model's colour, drawn from (seed, model id);
-4. the source's frame rotation (ShapeNet v1 -> v2 frame; others unchanged);
+4. the model's rotation into the object frame: its orientation file entry
+   where the source has one, else the source kind's default (ShapeNet v1 ->
+   v2 frame; others unchanged);
 5. zero-volume checks, then :func:`s3d_data.repair.repair` when the spec
    enables it.
 
@@ -78,6 +80,8 @@ def load(ref, spec):
     if ref.source == "procedural":
         mesh, params = procedural.generate(ref.category, spec.seed, ref.index)
         return mesh, {"source": "procedural", "params": params}
+    if ref.orientation is not None and ref.orientation.skip is not None:
+        raise MeshError(f"left out by the orientation file: {ref.orientation.skip}", ref.path)
     if ref.source in FRAMES:
         try:
             return load_file(ref, spec)
@@ -105,7 +109,7 @@ def load_file(ref, spec):
     tex_names, tex_warnings = _texture_warnings(parts, resolver, skip=bad_names)
     warnings = resolver.warnings(skip=tex_names) + tex_warnings + bad_images
     mesh, visual = merge_parts(parts, color)
-    rotation = frame_rotation(ref.source)
+    rotation, origin = model_rotation(ref)
     if not np.allclose(rotation, np.eye(3)):
         T = np.eye(4)
         T[:3, :3] = rotation
@@ -115,8 +119,8 @@ def load_file(ref, spec):
     info = {
         "source": ref.source, "file": rel, "format": ext[1:],
         "parts": len(parts), "visual": visual,
-        "frame": {"rotation": rotation.tolist(), "note": FRAMES[ref.source][1]
-                  + "; x_source = rotation @ x_file"},
+        "frame": {"rotation": rotation.tolist(), "from": origin,
+                  "note": "x_source = rotation @ x_file"},
     }
     if dropped:
         info["dropped_geometry"] = dropped
@@ -129,6 +133,15 @@ def load_file(ref, spec):
     if warnings:
         info["warnings"] = warnings
     return mesh, info
+
+
+def model_rotation(ref):
+    """((3, 3) rotation from the file of ``ref`` into the object frame,
+    where it comes from): its orientation file entry, else the source
+    kind's default (:data:`s3d_data.frame.FRAMES`)."""
+    if ref.orientation is not None:
+        return ref.orientation.matrix(), f"orientation file {ref.orientation.origin}"
+    return frame_rotation(ref.source), FRAMES[ref.source][1]
 
 
 def _read_parts(data: bytes, ext: str, rel: str, resolver):

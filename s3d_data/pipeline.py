@@ -67,6 +67,8 @@ class ModelResult(Sample):
     warnings: list = field(default_factory=list)
     binvox: dict | None = None
     """IoU with the source's ``*.solid.binvox``, where it has one."""
+    frame: dict | None = None
+    """The rotation into the object frame and where it came from (mesh files)."""
     times: dict = field(default_factory=dict)
     """Seconds per stage (STAGES)."""
 
@@ -84,6 +86,7 @@ def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) ->
     try:
         mesh, info = meshes.load(ref, spec)
         res.repair, res.warnings = info.get("repair"), list(info.get("warnings", []))
+        res.frame = info.get("frame")
         mesh, scale, translation = normalize(mesh)
         # The loader times its repair step; load is the rest.
         times["repair"] = float(info.pop("repair_seconds", 0.0))
@@ -142,14 +145,19 @@ def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) ->
     return res
 
 
-def resolve_spec(spec: RenderSpec, limit=None, seed=None, source=None) -> RenderSpec:
+def resolve_spec(spec: RenderSpec, limit=None, seed=None, source=None,
+                 orientation=None) -> RenderSpec:
     """``spec`` with command-line overrides applied (what the manifest records).
 
     source: a folder of meshes; replaces the spec's source (kind detected).
+    orientation: an orientation file for it (``[source] orientation``).
     """
     if source is not None:
         spec = dataclasses.replace(spec, source=dataclasses.replace(
             spec.source, type="auto", path=str(source)))
+    if orientation is not None:
+        spec = dataclasses.replace(spec, source=dataclasses.replace(
+            spec.source, orientation=str(orientation), orientation_sha256=""))
     if limit is not None:
         if limit < 1:
             raise ValueError(f"--limit must be at least 1, got {limit}")

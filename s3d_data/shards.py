@@ -23,8 +23,8 @@ from PIL import Image
 
 from .files import atomic_write_bytes, png_bytes
 
-FORMAT = "s3d-dataset/1"
-"""The manifest's ``format``."""
+FORMAT = "s3d-dataset/2"
+"""The manifest's ``format`` (docs/FORMAT.md, Changes)."""
 MANIFEST = "manifest.json"
 SHARD_DIR = "shards"
 SPLITS = ("train", "val", "test")

@@ -13,11 +13,18 @@ folder ``path``, as ``s3d-data render --source DIR`` does):
   a model id is the file's path relative to the folder, without extension,
   made filesystem-safe (``chair/sub/model.obj`` -> ``chair-sub-model``).
 
+A mesh source may have an orientation file (:mod:`s3d_data.orientation`):
+``[source] orientation``, else ``orientation.toml`` in the source folder.
+:func:`pin_orientation` records which file and its sha256 in the spec; the
+scan gives each model it names its entry (``MeshRef.orientation``), which
+the loader applies instead of the source kind's default rotation.
+
 See docs/SOURCES.md.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -28,6 +35,9 @@ from importlib import resources
 from pathlib import Path, PurePosixPath
 
 from . import procedural
+from .files import file_sha256
+from .orientation import FILE_NAME as ORIENTATION_FILE
+from .orientation import Orientation, OrientationError, read_orientation
 
 
 class SourceError(ValueError):
@@ -51,6 +61,9 @@ class MeshRef:
     """Index of a procedural model."""
     path: str | None = None
     """File of a model on disk, relative to the source root (POSIX form)."""
+    orientation: Orientation | None = None
+    """Its entry in the source's orientation file: the rotation the loader
+    applies instead of the source kind's default, or why it is left out."""
 
 
 MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
@@ -196,6 +209,7 @@ class _Scan:
     synset: str | None
     refs: list         # every model, sorted by id (before count)
     extra: str = ""
+    orientation: str = ""  # describe()'s words on the orientation file
 
 
 def _resolve_root(spec) -> Path:
@@ -248,6 +262,12 @@ def _want_synset(spec, what: str) -> str:
 
 
 def _scan(spec) -> _Scan:
+    scan = _scan_source(spec)
+    _apply_orientation(spec, scan)
+    return scan
+
+
+def _scan_source(spec) -> _Scan:
     src = spec.source
     if src.type == "procedural":
         if spec.category not in procedural.categories():
@@ -316,6 +336,71 @@ def _scan(spec) -> _Scan:
     return _Scan("folder", None, root, None, refs, extra)
 
 
+# ---------------------------------------------------------------- orientation
+
+def orientation_path(spec) -> Path | None:
+    """The orientation file of ``spec``'s mesh source, or None: ``[source]
+    orientation`` (``"none"``: no file), else ``orientation.toml`` in the
+    source folder where there is one.  Raises :class:`SourceError` for a
+    named file that is missing, or one named for a procedural source."""
+    name = spec.source.orientation
+    if spec.source.type == "procedural":
+        if name not in ("", "none"):
+            raise SourceError(f"[source] orientation = {name!r}: an orientation file is for "
+                              "mesh sources; procedural models are made in the object frame")
+        return None
+    if name == "none":
+        return None
+    if name:
+        path = Path(name).expanduser()
+        if not path.is_file():
+            raise SourceError(f"orientation file {path} does not exist or is not a file")
+        return path
+    beside = Path(spec.source.path).expanduser() / ORIENTATION_FILE if spec.source.path else None
+    return beside if beside is not None and beside.is_file() else None
+
+
+def pin_orientation(spec):
+    """``spec`` with ``[source] orientation`` and ``orientation_sha256`` set to
+    the file its run uses (none: unchanged); a file whose sha256 differs from
+    one the spec gives raises :class:`SourceError`."""
+    path = orientation_path(spec)
+    if path is None:
+        return spec
+    digest = file_sha256(path)
+    pinned = spec.source.orientation_sha256
+    if pinned and pinned != digest:
+        raise SourceError(f"orientation file {path} has sha256 {digest[:12]}..., the spec "
+                          f"pins {pinned[:12]}...: it was edited since")
+    return dataclasses.replace(spec, source=dataclasses.replace(
+        spec.source, orientation=str(path), orientation_sha256=digest))
+
+
+def _apply_orientation(spec, scan: _Scan) -> None:
+    """Give the scan's refs their orientation file entries (in place)."""
+    path = orientation_path(spec)
+    if path is None:
+        return
+    if spec.source.orientation_sha256:
+        pin_orientation(spec)  # raises for an edited file
+    try:
+        entries = read_orientation(path)
+    except OrientationError as e:
+        raise SourceError(str(e)) from None
+    ids = {r.model_id for r in scan.refs}
+    unknown = sorted(set(entries) - ids)
+    if unknown:
+        more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+        raise SourceError(f"{path}: [models.{unknown[0]}]: no such model in the source "
+                          f"({', '.join(unknown[:5])}{more} unknown; ids as the source names "
+                          "them, e.g. " + ", ".join(sorted(ids)[:3]) + ")")
+    scan.refs = [dataclasses.replace(r, orientation=entries[r.model_id])
+                 if r.model_id in entries else r for r in scan.refs]
+    skipped = sum(e.skip is not None for e in entries.values())
+    scan.orientation = (f"; orientation file {path}: {len(entries)} of {len(ids)} models"
+                        + (f" ({skipped} left out)" if skipped else ""))
+
+
 def list_models(spec):
     """MeshRefs of ``spec``'s source, sorted by model id, at most
     ``spec.source.count``; raises :class:`SourceError`."""
@@ -340,8 +425,9 @@ def describe(spec, scan=None) -> str:
         return f"procedural {spec.category} generator (seed {spec.seed}): {n} models"
     if scan.kind.startswith("shapenet-"):
         return (f"ShapeNetCore {scan.layout} root {scan.root}, synset "
-                f"{_synset_label(scan.synset)}: {take}")
+                f"{_synset_label(scan.synset)}: {take}{scan.orientation}")
     if scan.kind == "synset":
         what = f" {_synset_label(scan.synset)}" if scan.synset else ""
-        return f"ShapeNetCore {scan.layout} synset folder{what} {scan.root}: {take}"
-    return f"folder of meshes {scan.root} ({scan.extra}): {take}"
+        return (f"ShapeNetCore {scan.layout} synset folder{what} {scan.root}: "
+                f"{take}{scan.orientation}")
+    return f"folder of meshes {scan.root} ({scan.extra}): {take}{scan.orientation}"

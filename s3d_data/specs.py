@@ -44,6 +44,17 @@ class SourceSpec(_Spec):
     """Root folder of a mesh source on disk (relative paths are relative to
     the working directory); unused for ``procedural``.  Nothing outside it is
     read: material, texture and buffer paths leading elsewhere are refused."""
+    orientation: str = setting("")
+    """Orientation file (docs/SOURCES.md): per model, the rotation from its
+    mesh file into the object frame (y up, front -z), or a reason to leave
+    it out; relative paths are relative to the working directory.  Empty:
+    the source folder's ``orientation.toml`` where it has one; ``"none"``:
+    no file (each source kind's default rotation).  Not for ``procedural``."""
+    orientation_sha256: str = setting("")
+    """sha256 of the orientation file's bytes.  Filled in when a run starts,
+    so the manifest's spec names the exact file and an edited file makes
+    another spec (a resumed run never mixes two); where given, the file
+    must have it."""
     count: int = setting(1000, 1, 10_000_000)
     """Number of models to take from the source, in model-id order
     (``--limit`` lowers it)."""

@@ -141,7 +141,8 @@ def test_photos_become_cropped_image_only_samples(photo_dataset):
 def test_shard_members_and_manifest(photo_dataset, photo_tree, tmp_path):
     ds, proc, _ = photo_dataset
     m = shards.read_manifest(ds)
-    assert m["format"] == "s3d-dataset/1" and m["image_only"] is True and m["category"] == "mug"
+    assert m["format"] == shards.FORMAT == "s3d-dataset/2"
+    assert m["image_only"] is True and m["category"] == "mug"
     assert m["spec"]["camera"]["distance"] == 2.0 and m["spec"]["camera"]["fov_deg"] == 52.0
     assert m["spec"]["image"]["size"] == 64 and m["spec"]["crop"]["margin"] == 0.35
     assert m["spec"]["source"]["type"] == "photos" and m["versions"]["pillow"]

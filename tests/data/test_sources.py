@@ -564,8 +564,10 @@ def test_cli_mixed_folder_rejects_bad_files_and_renders_the_rest(tmp_path):
     assert m["models"]["a-textured"]["repair"]["path"].startswith("numpy")
     assert m["models"]["sphere"]["repair"]["path"] == "pymeshlab"
     assert m["agreement"]["median_coverage"] >= 0.97, m["agreement"]
-    assert m["spec"]["source"] == {"type": "auto", "path": str(tree), "count": 2000,
-                                   "time_limit_s": 120.0}
+    assert m["spec"]["source"] == {"type": "auto", "path": str(tree), "orientation": "",
+                                   "orientation_sha256": "", "count": 2000, "time_limit_s": 120.0}
+    frame = m["models"]["c-model"]["frame"]
+    assert frame["rotation"] == np.eye(3).tolist() and frame["from"].startswith("folder default")
     views = list(shards.iter_views(out / "mug"))
     assert {v["model_id"] for v in views} == set(GOOD) and len(views) == 24 * len(GOOD)
     # The textured box shows its texture (red and its complement, cyan), not
