@@ -22,6 +22,7 @@ from .images import ImageSourceError, build_images
 from .inspect import contact_sheet
 from .meanshape import meanshape_dataset
 from .meshes import MeshError
+from .orient import orient_folder
 from .pipeline import resolve_spec
 from .render import BACKENDS, RenderError, probe_backend
 from .shards import DatasetError
@@ -67,6 +68,9 @@ def main():
 @click.option("--source", type=click.Path(path_type=Path),
               help="Folder of meshes (ShapeNetCore v1/v2 root, a synset, or any folder) "
                    "instead of the spec's source; its kind is detected.")
+@click.option("--orientation", type=click.Path(dir_okay=False, path_type=Path),
+              help="Orientation file for the source (docs/SOURCES.md); default: the source "
+                   "folder's orientation.toml, where it has one.")
 @click.option("--part", metavar="I/N",
               help="Render only the I-th of N deterministic shares of the shards "
                    "(Slurm arrays, any scheduler); join separate part folders with `merge`.")
@@ -76,7 +80,8 @@ def main():
 @click.option("--overwrite", is_flag=True, help="Replace a dataset (or unfinished run) of another spec.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_clean_errors
-def render(spec, out, limit, workers, backend, seed, source, part, executor, address, overwrite, quiet):
+def render(spec, out, limit, workers, backend, seed, source, orientation, part, executor, address,
+           overwrite, quiet):
     """Render the dataset of SPEC (a render_specs/*.toml file).
 
     Writes OUT/<category>/ with shards, meanshape.npy and manifest.json.
@@ -85,7 +90,8 @@ def render(spec, out, limit, workers, backend, seed, source, part, executor, add
     manifest with a reason), 2 for bad input, else 0.
     """
     try:
-        resolved = resolve_spec(load_spec(spec), limit=limit, seed=seed, source=source)
+        resolved = resolve_spec(load_spec(spec), limit=limit, seed=seed, source=source,
+                                orientation=orientation)
         part = parse_part(part) if part else None
         if address and executor != "ray":
             raise ValueError("--address needs --executor ray")
@@ -176,6 +182,37 @@ def procedural(category, count, out, fmt, seed, raw):
                         f"available: {', '.join(catalogue.categories())}")
     paths = catalogue.export(category, count, out, seed=seed, fmt=fmt, normalize=not raw)
     click.echo(f"{len(paths)} {category} models -> {out}/ ({paths[0].name} ... {paths[-1].name})")
+
+
+@main.command()
+@click.argument("folder", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--category", help="Category of the meshes (a procedural one, compared with) "
+                                 "[default: FOLDER's name].")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Orientation file to write [default: FOLDER/orientation.toml, which "
+                   "`render --source FOLDER` then reads].")
+@click.option("--sheet", type=click.Path(dir_okay=False, path_type=Path),
+              help="Contact sheet PNG [default: OUT with .png].")
+@click.option("--backend", type=click.Choice(BACKENDS + ("auto",)), default="auto", show_default=True)
+@click.option("--overwrite", is_flag=True, help="Replace an existing orientation file or sheet.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_clean_errors
+def orient(folder, category, out, sheet, backend, overwrite, quiet):
+    """Propose an orientation file for the meshes in FOLDER, for a person to check.
+
+    Each mesh gets the rotation (up and front, in its file's coordinates)
+    under which it best matches procedural models of the category; the
+    contact sheet shows every mesh so turned, front towards the viewer.
+    Check it, correct the entries that are wrong, then render with
+    --orientation OUT (docs/SOURCES.md).
+    """
+    category = category or folder.name
+    announce = None if quiet else (lambda line: click.echo(line, err=True))
+    summary = orient_folder(folder, category, out, sheet, overwrite=overwrite,
+                            progress=not quiet, backend=backend, announce=announce)
+    click.echo(summary.line())
+    for mid, why in summary.failed:
+        click.echo(f"not loaded {mid}: {why}", err=True)
 
 
 @main.command()
