@@ -85,7 +85,7 @@ def test_cli_writes_a_file_the_loader_applies_and_a_sheet(tmp_path):
     assert all("proposed from the" in line for line in out.read_text().splitlines()
                if line.startswith("note"))
     w, h = Image.open(sheet).size
-    assert w > 6 * 256 and h > 256  # a row of six tiles of two 128-pixel views
+    assert (w, h) == (6 * (2 * 128 + 4), 14 + 128 + 4)  # one row of six tiles: two views, a label
     # Found beside the folder, the file turns every model back upright.
     spec = sources.pin_orientation(RenderSpec(category="chair",
                                               source=SourceSpec(type="auto", path=str(folder))))
