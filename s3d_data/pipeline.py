@@ -14,7 +14,7 @@ import numpy as np
 from . import agreement as agree
 from . import binvox, cameras, meshes, shards, sources
 from .frame import normalize
-from .render import Renderer, downsample
+from .render import Renderer
 from .specs import RenderSpec
 from .voxelize import voxelize
 
@@ -105,11 +105,10 @@ def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) ->
     t = time.perf_counter()
     c, img, light = spec.camera, spec.image, spec.lighting
     azs, els, K, Rs, ts = view_cameras(spec, ref.model_id)
-    color, depth = renderer.render(mesh, K, Rs, ts, background=img.background, ambient=light.ambient,
-                                   key_intensity=light.key_intensity,
-                                   fill_intensity=light.fill_intensity,
-                                   znear=c.znear, zfar=c.distance + 1.0)
-    rgb, mask, depth = downsample(color, depth, img.supersample)
+    rgb, mask, depth = renderer.render_images(
+        mesh, K, Rs, ts, background=img.background, ambient=light.ambient,
+        key_intensity=light.key_intensity, fill_intensity=light.fill_intensity,
+        znear=c.znear, zfar=c.distance + 1.0)
     # Check what is stored: the 8-bit mask.
     mask = (np.rint(mask * 255) / 255).astype(np.float32)
     times["render"] = time.perf_counter() - t

@@ -124,20 +124,46 @@ def _pyrender():
     return pyrender
 
 
-def _light_pose(cam_pose, direction):
-    """Pose of a directional light shining along ``direction`` (camera-local,
-    OpenGL axes), attached to the camera."""
+# Our scenes hold exactly two directional lights (key and fill) and no point
+# or spot lights.  pyrender's fragment shader loops over uniform light counts;
+# with the counts as constants llvmpipe drops the empty loops and shades in
+# about half the time, with the same pixels.  pyrender applies its shader
+# "defines" as plain text substitutions, so these turn the loop bounds into
+# constants.
+_SCENE_LIGHTS = {"i < n_directional_lights": "i < 2", "i < n_point_lights": "i < 0",
+                 "i < n_spot_lights": "i < 0"}
+
+
+def _scene_shaders(pyrender):
+    """A pyrender shader cache whose mesh shader is specialised to our lights."""
+    from pyrender.shader_program import ShaderProgramCache
+
+    class SceneShaders(ShaderProgramCache):
+        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None,
+                        defines=None):
+            if fragment_shader == "mesh.frag":
+                defines = {**(defines or {}), **_SCENE_LIGHTS}
+            return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+
+    return SceneShaders()
+
+
+def _light_local(direction):
+    """Pose, relative to the camera (OpenGL axes), of a directional light
+    shining along ``direction``: (4, 4) float64."""
     d = np.asarray(direction, dtype=np.float64)
     z = -d / np.linalg.norm(d)
     x = np.cross([0.0, 1.0, 0.0], z)
     x /= np.linalg.norm(x)
     local = np.eye(4)
     local[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    return cam_pose @ local
+    return local
 
 
-_KEY_DIR = (0.45, -0.6, -1.0)   # from the upper left, behind the camera
-_FILL_DIR = (-0.8, 0.1, -1.0)   # from the right
+# Both lights are attached to the camera: from the upper left, behind the
+# camera (key), and from the right (fill).
+_KEY_LOCAL = _light_local((0.45, -0.6, -1.0))
+_FILL_LOCAL = _light_local((-0.8, 0.1, -1.0))
 
 
 # Open renderers of this process per backend (see Renderer.close).
@@ -178,6 +204,7 @@ class Renderer:
             raise RenderError(f"could not start a {self.backend} GL context: {e}. "
                               f"Check {GL_PACKAGES} and run `s3d-data doctor`.") from None
         _LIVE[self.backend] += 1
+        self._gl._renderer._program_cache = _scene_shaders(self._pr)
         from OpenGL import GL  # bound by _pyrender above, after the backend was chosen
         self.gl_renderer = GL.glGetString(GL.GL_RENDERER).decode()
 
@@ -202,29 +229,33 @@ class Renderer:
         Returns high-resolution buffers: color (V, S, S, 3) uint8 and depth
         (V, S, S) float32 camera-space z, 0 where empty; S = image_size * supersample.
         smooth: interpolate vertex normals (else flat faces).
-        Use :func:`downsample` for the stored images.
+        Use :func:`downsample` for the stored images, or :meth:`render_images`.
         """
-        pr = self._pr
-        side = self.image_size * self.supersample
-        Ks = scale_intrinsics(K, self.supersample)
-        scene = pr.Scene(bg_color=[*background, 0.0], ambient_light=[ambient] * 3)
-        scene.add(pr.Mesh.from_trimesh(mesh, smooth=smooth))
-        cam = scene.add(pr.IntrinsicsCamera(Ks[0, 0], Ks[1, 1], Ks[0, 2], Ks[1, 2],
-                                            znear=znear, zfar=zfar))
-        key = scene.add(pr.DirectionalLight(intensity=key_intensity))
-        fill = scene.add(pr.DirectionalLight(intensity=fill_intensity))
-        flags = pr.RenderFlags.SKIP_CULL_FACES  # real meshes have flipped faces
-        colors = np.empty((len(Rs), side, side, 3), np.uint8)
-        depths = np.empty((len(Rs), side, side), np.float32)
-        for i, (R, t) in enumerate(zip(Rs, ts)):
-            pose = opengl_pose(R, t)
-            scene.set_pose(cam, pose)
-            scene.set_pose(key, _light_pose(pose, _KEY_DIR))
-            scene.set_pose(fill, _light_pose(pose, _FILL_DIR))
-            color, depth = self._gl.render(scene, flags=flags)
-            colors[i] = color[..., :3]
-            depths[i] = depth
-        return colors, depths
+        colors, window = self._draw(mesh, K, Rs, ts, background, ambient, key_intensity,
+                                    fill_intensity, znear, zfar, smooth)
+        return (np.ascontiguousarray(colors[:, ::-1, :, :3]),
+                _camera_depth(window[:, ::-1], znear, zfar))
+
+    def render_images(self, mesh, K, Rs, ts, *, background=(1.0, 1.0, 1.0), ambient=0.35,
+                      key_intensity=2.5, fill_intensity=1.0, znear=0.05, zfar=10.0,
+                      smooth=False):
+        """The stored images of views of ``mesh``: what :func:`downsample` makes
+        of :meth:`render`'s buffers, bit for bit, without building them.
+
+        Arguments as :meth:`render`.  Returns rgb (V, H, H, 3) uint8, mask
+        (V, H, H) float32 in [0, 1] and depth (V, H, H) float32; H = image_size.
+        """
+        colors, window = self._draw(mesh, K, Rs, ts, background, ambient, key_intensity,
+                                    fill_intensity, znear, zfar, smooth)
+        f = self.supersample
+        n = f * f
+        rgb = ((_block_sum(colors, f, np.uint16) + n // 2) // n)[:, ::-1, :, :3]
+        covered = _block_sum(window < 1.0, f, _count_dtype(n))[:, ::-1]
+        mask = (covered / np.float32(n)).astype(np.float32)
+        # Camera z grows with window depth, so the nearest sample's camera z is
+        # the camera z of the smallest window depth (1 where nothing was drawn).
+        near = _block_min(window, f)[:, ::-1]
+        return rgb.astype(np.uint8), mask, _camera_depth(near, znear, zfar)
 
     def surface_views(self, vertices, faces, color, K, Rs, ts, *, smooth=False, zfar=10.0):
         """Views of a surface in one colour, at the stored size: rgb
@@ -237,28 +268,123 @@ class Renderer:
         rgba = np.append(np.round(np.asarray(color, np.float64)), 255).astype(np.uint8)
         mesh = trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False,
                                vertex_colors=np.tile(rgba, (len(vertices), 1)))
-        color_hi, depth_hi = self.render(mesh, np.asarray(K, np.float64), Rs, ts, zfar=zfar,
-                                         smooth=smooth)
-        return downsample(color_hi, depth_hi, self.supersample)[0]
+        return self.render_images(mesh, np.asarray(K, np.float64), Rs, ts, zfar=zfar,
+                                  smooth=smooth)[0]
 
+    def _draw(self, mesh, K, Rs, ts, background, ambient, key_intensity, fill_intensity,
+              znear, zfar, smooth):
+        """Draw the views and read back what the images need, one view at a time.
+
+        Returns color (V, S, S, 4) uint8 RGBA and window depth (V, S, S)
+        float32 in [0, 1] (1 where nothing was drawn), both in GL row order
+        (bottom row first).  pyrender's scene, shaders and lighting are used
+        as its ``render`` uses them; its per-call scene walk, the copy between
+        framebuffers and the per-view depth conversion are left out.
+        """
+        from OpenGL import GL
+        from pyrender.constants import ProgramFlags
+        pr = self._pr
+        side = self.image_size * self.supersample
+        Ks = scale_intrinsics(K, self.supersample)
+        scene = pr.Scene(bg_color=[*background, 0.0], ambient_light=[ambient] * 3)
+        node = scene.add(pr.Mesh.from_trimesh(mesh, smooth=smooth))
+        camera = pr.IntrinsicsCamera(Ks[0, 0], Ks[1, 1], Ks[0, 2], Ks[1, 2], znear=znear, zfar=zfar)
+        scene.add(camera)
+        lights = ((_KEY_LOCAL, float(key_intensity)), (_FILL_LOCAL, float(fill_intensity)))
+        # real meshes have flipped faces: no culling
+        flags = pr.RenderFlags.SKIP_CULL_FACES | pr.RenderFlags.OFFSCREEN
+        colors = np.empty((len(Rs), side, side, 4), np.uint8)
+        window = np.empty((len(Rs), side, side), np.float32)
+        platform, gl = self._gl._platform, self._gl._renderer
+        platform.make_current()
+        try:
+            gl.viewport_width = gl.viewport_height = side
+            gl._update_context(scene, flags)
+            gl._configure_forward_pass_viewport(flags)  # binds the (single-sample) framebuffer
+            P = camera.get_projection_matrix(width=side, height=side)
+            model = scene.get_pose(node)
+            programs = [gl._get_primitive_program(p, flags, ProgramFlags.USE_MATERIAL)
+                        for p in node.mesh.primitives]
+            for program in set(programs):
+                # What pyrender's _bind_lighting sets that is equal in every view
+                # (the light counts are constants of the shader: _SCENE_LIGHTS).
+                program._bind()
+                program.set_uniform("ambient_light", scene.ambient_light)
+                for k, (_, intensity) in enumerate(lights):
+                    program.set_uniform(f"directional_lights[{k}].color", np.ones(3))
+                    program.set_uniform(f"directional_lights[{k}].intensity", intensity)
+            GL.glClearColor(*scene.bg_color)
+            GL.glEnable(GL.GL_MULTISAMPLE)
+            for i, (R, t) in enumerate(zip(Rs, ts)):
+                pose = opengl_pose(R, t)
+                V = np.linalg.inv(pose)
+                GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+                for primitive, program in zip(node.mesh.primitives, programs):
+                    program._bind()
+                    program.set_uniform("V", V)
+                    program.set_uniform("P", P)
+                    program.set_uniform("cam_pos", pose[:3, 3])
+                    for k, (local, _) in enumerate(lights):
+                        # A light shines along -z of its pose (pyrender's convention).
+                        program.set_uniform(f"directional_lights[{k}].direction",
+                                            -(pose @ local)[:3, 2])
+                    gl._bind_and_draw_primitive(primitive=primitive, pose=model,
+                                                program=program, flags=flags)
+                    gl._reset_active_textures()
+                GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, gl._main_fb_ms)
+                GL.glReadPixels(0, 0, side, side, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, colors[i])
+                GL.glReadPixels(0, 0, side, side, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT, window[i])
+            GL.glUseProgram(0)
+        finally:
+            platform.make_uncurrent()
+        return colors, window
+
+
+def _camera_depth(window, znear, zfar):
+    """Camera-space z from window depth, as pyrender converts it (float32,
+    same operations, so the same bits); 0 where the window depth is 1 (empty)."""
+    empty = window == 1.0
+    ndc = 2.0 * window - 1.0
+    z = (2.0 * znear * zfar) / (zfar + znear - ndc * (zfar - znear))
+    z[empty] = 0.0
+    return z.astype(np.float32, copy=False)
 
 def _block_sum(a, factor, dtype):
     """Sums of factor x factor pixel blocks: a (L, S, S, ...) -> (L, S/f, S/f, ...).
 
-    Summing strided slices is several times faster than a reduction over
-    the two block axes of a 6-d view.
+    Rows are summed by one reduction, columns by adding strided slices:
+    both several times faster than a reduction over the two block axes of a
+    6-d view.
     """
     L, S = a.shape[0], a.shape[1]
     H, rest = S // factor, a.shape[3:]
-    x = a.astype(dtype, copy=False).reshape(L, H, factor, -1)
-    rows = x[:, :, 0].copy()
-    for i in range(1, factor):
-        rows += x[:, :, i]
+    rows = np.add.reduce(a.reshape(L, H, factor, -1), axis=2, dtype=dtype)
     y = rows.reshape(L, H, H, factor, -1)
     out = y[:, :, :, 0].copy()
     for i in range(1, factor):
         out += y[:, :, :, i]
     return out.reshape(L, H, H, *rest)
+
+
+def _count_dtype(n):
+    """Smallest unsigned type that counts up to n samples (colour sums of up
+    to 16 x 16 samples of 255 fit in uint16)."""
+    return np.uint8 if n < 256 else np.uint16
+
+
+def _block_min(a, factor):
+    """Minima of factor x factor pixel blocks: a (L, S, S) -> (L, S/f, S/f)."""
+    L, S = a.shape[0], a.shape[1]
+    H = S // factor
+    x = a.reshape(L, H, factor, S)
+    rows = x[:, :, 0].copy()
+    for i in range(1, factor):
+        np.minimum(rows, x[:, :, i], out=rows)
+    y = rows.reshape(L, H, H, factor)
+    out = y[..., 0].copy()
+    for i in range(1, factor):
+        np.minimum(out, y[..., i], out=out)
+    return out
 
 
 def downsample(color, depth, factor):
@@ -272,11 +398,8 @@ def downsample(color, depth, factor):
     """
     n = factor * factor
     covered = depth > 0
-    mask = (_block_sum(covered, factor, np.int32) / np.float32(n)).astype(np.float32)
-    rgb = ((_block_sum(color, factor, np.int32) + n // 2) // n).astype(np.uint8)
-    V, S = depth.shape[0], depth.shape[1]
-    H = S // factor
-    near = np.where(covered, depth, np.float32(np.inf)).reshape(V, H, factor, H, factor)
-    near = near.min(axis=(2, 4))
+    mask = (_block_sum(covered, factor, _count_dtype(n)) / np.float32(n)).astype(np.float32)
+    rgb = ((_block_sum(color, factor, np.uint16) + n // 2) // n).astype(np.uint8)
+    near = _block_min(np.where(covered, depth, np.float32(np.inf)), factor)
     near[~np.isfinite(near)] = 0
     return rgb, mask, near.astype(np.float32)

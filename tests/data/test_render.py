@@ -88,3 +88,17 @@ def test_closing_one_renderer_leaves_the_others_working(renderer, gl_backend):
     after = renderer.render(box, K, R[None], t[None], zfar=3.0)
     np.testing.assert_array_equal(before[0], after[0])
     np.testing.assert_array_equal(before[1], after[1])
+
+
+@pytest.mark.gl
+def test_render_images_equal_downsampled_buffers(renderer, mug):
+    # The pipeline's path (block sums of the raw GL buffers, camera z of the
+    # nearest window depth) gives what downsample makes of render's buffers.
+    K = cameras.intrinsics(64, 52.0)
+    Rs, ts = zip(*(cameras.extrinsics(a, e, 2.0) for a, e in [(0, 0), (75, 30), (200, 12)]))
+    Rs, ts = np.stack(Rs), np.stack(ts)
+    expected = downsample(*renderer.render(mug, K, Rs, ts, zfar=3.0), 4)
+    got = renderer.render_images(mug, K, Rs, ts, zfar=3.0)
+    for e, g in zip(expected, got):
+        assert e.dtype == g.dtype and e.shape == g.shape
+        np.testing.assert_array_equal(e, g)
