@@ -114,11 +114,10 @@ def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) ->
     times["render"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    sils = agree.voxel_silhouettes(vox, K, Rs, ts, img.size, img.supersample)
-    for v in range(len(Rs)):
-        iou, cov = agree.agreement(mask[v], sils[v])
-        res.iou.append(round(iou, 4))
-        res.coverage.append(round(cov, 4))
+    iou, cov = agree.agreements(mask, agree.voxel_silhouettes(vox, K, Rs, ts, img.size,
+                                                              img.supersample))
+    res.iou = [round(float(x), 4) for x in iou]
+    res.coverage = [round(float(x), 4) for x in cov]
     res.flagged = bool(np.median(res.iou) < spec.agreement.min_iou
                        or np.median(res.coverage) < spec.agreement.min_coverage)
     times["agreement"] = time.perf_counter() - t

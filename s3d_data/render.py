@@ -249,8 +249,8 @@ class Renderer:
                                     fill_intensity, znear, zfar, smooth)
         f = self.supersample
         n = f * f
-        rgb = ((_block_sum(colors, f, np.uint16) + n // 2) // n)[:, ::-1, :, :3]
-        covered = _block_sum(window < 1.0, f, _count_dtype(n))[:, ::-1]
+        rgb = ((block_sum(colors, f, np.uint16) + n // 2) // n)[:, ::-1, :, :3]
+        covered = block_sum(window < 1.0, f, _count_dtype(n))[:, ::-1]
         mask = (covered / np.float32(n)).astype(np.float32)
         # Camera z grows with window depth, so the nearest sample's camera z is
         # the camera z of the smallest window depth (1 where nothing was drawn).
@@ -349,7 +349,8 @@ def _camera_depth(window, znear, zfar):
     z[empty] = 0.0
     return z.astype(np.float32, copy=False)
 
-def _block_sum(a, factor, dtype):
+
+def block_sum(a, factor, dtype):
     """Sums of factor x factor pixel blocks: a (L, S, S, ...) -> (L, S/f, S/f, ...).
 
     Rows are summed by one reduction, columns by adding strided slices:
@@ -398,8 +399,8 @@ def downsample(color, depth, factor):
     """
     n = factor * factor
     covered = depth > 0
-    mask = (_block_sum(covered, factor, _count_dtype(n)) / np.float32(n)).astype(np.float32)
-    rgb = ((_block_sum(color, factor, np.uint16) + n // 2) // n).astype(np.uint8)
+    mask = (block_sum(covered, factor, _count_dtype(n)) / np.float32(n)).astype(np.float32)
+    rgb = ((block_sum(color, factor, np.uint16) + n // 2) // n).astype(np.uint8)
     near = _block_min(np.where(covered, depth, np.float32(np.inf)), factor)
     near[~np.isfinite(near)] = 0
     return rgb, mask, near.astype(np.float32)
