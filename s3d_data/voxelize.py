@@ -37,64 +37,95 @@ def surface_voxels(vertices, faces, resolution=32):
     grid = np.zeros((n, n, n), dtype=bool)
     if len(tri) == 0:
         return grid
-    lo = np.clip(np.floor(tri.min(axis=1)), 0, n - 1).astype(np.int64)
-    hi = np.clip(np.ceil(tri.max(axis=1)) - 1, 0, n - 1).astype(np.int64)
+    v0, v1, v2 = (np.ascontiguousarray(tri[:, k]) for k in range(3))
+    low, high = np.minimum(np.minimum(v0, v1), v2), np.maximum(np.maximum(v0, v1), v2)
+    lo = np.clip(np.floor(low), 0, n - 1).astype(np.int64)
+    hi = np.clip(np.ceil(high) - 1, 0, n - 1).astype(np.int64)
     # A face flat on the centre plane (not moved by the shrink) has hi < lo
     # along that axis; it still meets the cell above the plane.
     hi = np.maximum(hi, lo)
     span = hi - lo + 1
-    counts = span.prod(axis=1)
-    order = np.arange(len(tri))
+    counts = span[:, 0] * span[:, 1] * span[:, 2]
+    # A triangle within one cell's cube meets it (most of a fine mesh's).
+    one = counts == 1
+    grid[lo[one, 0], lo[one, 1], lo[one, 2]] = True
+    many = np.nonzero(~one)[0]
+    tests = _TriangleTests(v0[many], v1[many], v2[many], low[many], high[many], 0.5)
+    lo, span, counts = lo[many], span[many], counts[many]
     start = 0
-    while start < len(tri):
+    while start < len(many):
         # Whole triangles per chunk, at least one.
         cum = np.cumsum(counts[start:])
         stop = start + max(1, int(np.searchsorted(cum, _CHUNK, side="right")))
-        idx = order[start:stop]
+        idx = np.arange(start, stop)
         rep = np.repeat(idx, counts[idx])
         # Offsets of each pair's cell inside its triangle's bounding box.
         local = np.arange(len(rep)) - np.repeat(np.cumsum(counts[idx]) - counts[idx], counts[idx])
         sy, sz = span[rep, 1], span[rep, 2]
         cells = lo[rep] + np.stack([local // (sy * sz), (local // sz) % sy, local % sz], axis=1)
-        hit = _tri_box_overlap(tri[rep] - (cells + 0.5)[:, None, :], 0.5)
-        c = cells[hit]
+        # Cells already marked need no test.
+        new = ~grid[cells[:, 0], cells[:, 1], cells[:, 2]]
+        rep, cells = rep[new], cells[new]
+        c = cells[tests.overlap(rep, cells + 0.5)]
         grid[c[:, 0], c[:, 1], c[:, 2]] = True
         start = stop
     return grid
 
 
-def _tri_box_overlap(tri, h):
-    """Separating-axis test (Akenine-Moller) of triangles against the box
-    [-h, h]^3 centred at the origin.
+class _TriangleTests:
+    """Separating-axis test (Akenine-Moller) of triangles against boxes
+    [c - h, c + h]^3, with what depends on the triangle alone computed once.
 
-    tri: (P, 3, 3) triangle corners relative to the box centre.
-    Returns (P,) bool.
+    v0, v1, v2: (T, 3) corners; low, high: (T, 3) their minimum and maximum.
     """
-    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    ok = np.ones(len(tri), dtype=bool)
-    # Box face normals.
-    ok &= (tri.min(axis=1) <= h).all(axis=1) & (tri.max(axis=1) >= -h).all(axis=1)
-    # Triangle normal.
-    e0, e1, e2 = v1 - v0, v2 - v1, v0 - v2
-    normal = np.cross(e0, e1)
-    dist = np.einsum("ij,ij->i", normal, v0)
-    radius = h * np.abs(normal).sum(axis=1)
-    ok &= np.abs(dist) <= radius
-    # Cross products of the box axes with the triangle edges.
-    for e in (e0, e1, e2):
-        for axis in range(3):
-            a = np.zeros_like(e)
-            # axis x edge, written out: unit vector u_axis cross e.
-            if axis == 0:
-                a[:, 1], a[:, 2] = -e[:, 2], e[:, 1]
-            elif axis == 1:
-                a[:, 0], a[:, 2] = e[:, 2], -e[:, 0]
-            else:
-                a[:, 0], a[:, 1] = -e[:, 1], e[:, 0]
-            p0, p1, p2 = (np.einsum("ij,ij->i", a, v) for v in (v0, v1, v2))
-            r = h * np.abs(a).sum(axis=1)
-            ok &= (np.minimum(np.minimum(p0, p1), p2) <= r) & (np.maximum(np.maximum(p0, p1), p2) >= -r)
-    return ok
+
+    def __init__(self, v0, v1, v2, low, high, h):
+        self.low, self.high, self.h = low, high, h
+        e0, e1, e2 = v1 - v0, v2 - v1, v0 - v2
+        self.normal = _cross(e0, e1)
+        self.dist = _dot(self.normal, v0)
+        self.radius = h * np.abs(self.normal).sum(axis=1)
+        # Axes u_k x e for the box axes u_k and the edges e: (T, 9, 3).
+        axes = []
+        for e in (e0, e1, e2):
+            zero = np.zeros(len(e))
+            axes += [np.stack([zero, -e[:, 2], e[:, 1]], 1), np.stack([e[:, 2], zero, -e[:, 0]], 1),
+                     np.stack([-e[:, 1], e[:, 0], zero], 1)]
+        self.axes = np.stack(axes, axis=1)
+        p = np.stack([np.einsum("tak,tk->ta", self.axes, v) for v in (v0, v1, v2)])
+        self.pmin, self.pmax = p.min(axis=0), p.max(axis=0)
+        self.axis_radius = h * np.abs(self.axes).sum(axis=2)
+
+    def overlap(self, t, centre):
+        """(P,) bool: triangle t[i] meets the box centred at centre[i] (P, 3)."""
+        h = self.h
+        ok = ((self.low[t] - centre <= h) & (self.high[t] - centre >= -h)).all(axis=1)
+        ok &= np.abs(self.dist[t] - _dot(self.normal[t], centre)) <= self.radius[t]
+        idx = np.nonzero(ok)[0]
+        t, centre = t[idx], centre[idx]
+        proj = np.einsum("pak,pk->pa", self.axes[t], centre)
+        r = self.axis_radius[t]
+        inside = ((self.pmin[t] - proj <= r) & (self.pmax[t] - proj >= -r)).all(axis=1)
+        ok[idx[~inside]] = False
+        return ok
+
+
+def _cross(a, b):
+    """Row-wise cross products of (P, 3) arrays."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+def _products(p, q):
+    """(P, 3) @ (3, F) without BLAS, whose threads only contend with the
+    other render workers for such thin products."""
+    return np.einsum("pk,kf->pf", p, q)
+
+
+def _dot(a, b):
+    """Row-wise dot products of (P, 3) arrays."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def outside_cells(surface, close_holes=0):
@@ -124,18 +155,33 @@ def winding_numbers(vertices, faces, points, chunk=2_000_000):
     vertices (V, 3), faces (F, 3), points (P, 3).  Returns (P,) float64: how
     often the surface wraps each point; ~1 inside a closed, outward-oriented
     part even where its surface has holes, ~0 outside.
+
+    Each triangle (A, B, C) adds its solid angle seen from p, from
+    a = A - p, b = B - p, c = C - p.  Every term is written through the
+    corners and p alone (a . b = A . B - p . (A + B) + p . p, and
+    a . (b x c) = A . (B x C) - p . (A x B + B x C + C x A)), so all points
+    against all triangles take a few matrix products.  The expansions lose
+    digits only within about 1e-7 of a corner; a point that is not in a
+    surface cell is half a cell away.
     """
     tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
     points = np.asarray(points, dtype=np.float64)
+    A, B, C = tri[:, 0], tri[:, 1], tri[:, 2]
+    volume = _dot(A, _cross(B, C))                             # (F,)
+    normal = (_cross(A, B) + _cross(B, C) + _cross(C, A)).T    # (3, F)
+    corners = np.stack([A, B, C], axis=1)                      # (F, 3, 3)
+    norms2 = (corners ** 2).sum(axis=2).T                      # (3, F): |A|^2, |B|^2, |C|^2
+    pairs = np.stack([_dot(A, B), _dot(B, C), _dot(C, A)])      # (3, F)
+    sums = [(A + B).T, (B + C).T, (C + A).T]
     out = np.zeros(len(points))
     step = max(1, chunk // max(1, len(tri)))
     for s in range(0, len(points), step):
-        abc = tri[None] - points[s:s + step, None, None, :]  # (P, F, 3, 3)
-        a, b, c = abc[:, :, 0], abc[:, :, 1], abc[:, :, 2]
-        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
-        dot = lambda x, y: np.einsum("pfi,pfi->pf", x, y)  # noqa: E731
-        det = dot(a, np.cross(b, c))
-        den = la * lb * lc + dot(a, b) * lc + dot(b, c) * la + dot(c, a) * lb
+        p = points[s:s + step]
+        pp = _dot(p, p)[:, None]
+        la, lb, lc = (np.sqrt(norms2[k] - 2.0 * _products(p, corners[:, k].T) + pp) for k in range(3))
+        ab, bc, ca = (pairs[k] - _products(p, sums[k]) + pp for k in range(3))
+        det = volume - _products(p, normal)
+        den = la * lb * lc + ab * lc + bc * la + ca * lb
         out[s:s + step] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
     return out
 
