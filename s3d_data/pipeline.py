@@ -72,60 +72,106 @@ class ModelResult(Sample):
 
 
 def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> ModelResult:
-    """Load, normalise, voxelise, render and check one model.
+    """Load, normalise, render, voxelise and check one model.
 
     A problem with the model itself becomes ``error`` (the run goes on);
     a GL failure raises :class:`RenderError` (the run cannot go on).
     """
-    split = split_of(ref.model_id, spec.splits)
-    res = ModelResult(ref.model_id, split)
-    times = res.times
+    return finish_model(render_model(ref, spec, renderer))
+
+
+@dataclass
+class RenderedModel:
+    """A model between the two halves of :func:`process_model`: what the GL
+    context made of it (:func:`render_model`), before the numpy work on it
+    (:func:`finish_model`), which may run in another thread."""
+
+    spec: RenderSpec
+    ref: sources.MeshRef
+    result: ModelResult
+    mesh: object = None
+    """The prepared trimesh (object frame); None if loading failed."""
+    info: dict = field(default_factory=dict)
+    scale: float = 1.0
+    translation: np.ndarray | None = None
+    cameras: tuple = ()
+    """azimuths, elevations (V,) degrees, K (3, 3), Rs (V, 3, 3), ts (V, 3)."""
+    images: tuple = ()
+    """rgb (V, H, W, 3) uint8, mask (V, H, W) float32 (8-bit steps), depth (V, H, W) float32."""
+
+
+def render_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> RenderedModel:
+    """The half of :func:`process_model` that needs the GL context: load,
+    normalise and render the views."""
+    res = ModelResult(ref.model_id, split_of(ref.model_id, spec.splits))
+    out = RenderedModel(spec, ref, res)
     t = time.perf_counter()
     try:
         mesh, info = meshes.load(ref, spec)
         res.repair, res.warnings = info.get("repair"), list(info.get("warnings", []))
-        mesh, scale, translation = normalize(mesh)
-        # The loader times its repair step; load is the rest.
-        times["repair"] = float(info.pop("repair_seconds", 0.0))
-        times["load"] = time.perf_counter() - t - times["repair"]
-        t = time.perf_counter()
+        out.mesh, out.scale, out.translation = normalize(mesh)
+    except meshes.MeshError as e:
+        res.error, res.file = e.reason, e.file or ref.path
+        return out
+    except (ValueError, IndexError) as e:
+        res.error, res.file = f"{type(e).__name__}: {e}", ref.path
+        return out
+    # The loader times its repair step; load is the rest.
+    res.times["repair"] = float(info.pop("repair_seconds", 0.0))
+    res.times["load"] = time.perf_counter() - t - res.times["repair"]
+    out.info = info
+
+    t = time.perf_counter()
+    c, img, light = spec.camera, spec.image, spec.lighting
+    out.cameras = azs, els, K, Rs, ts = view_cameras(spec, ref.model_id)
+    rgb, mask, depth = renderer.render_images(
+        out.mesh, K, Rs, ts, background=img.background, ambient=light.ambient,
+        key_intensity=light.key_intensity, fill_intensity=light.fill_intensity,
+        znear=c.znear, zfar=c.distance + 1.0)
+    # Check what is stored: the 8-bit mask.
+    out.images = rgb, (np.rint(mask * 255) / 255).astype(np.float32), depth
+    res.times["render"] = time.perf_counter() - t
+    return out
+
+
+def finish_model(model: RenderedModel) -> ModelResult:
+    """The numpy half of :func:`process_model`: voxelise, check the voxels
+    against the masks, encode the sample."""
+    spec, ref, res, mesh = model.spec, model.ref, model.result, model.mesh
+    if res.error is not None:
+        return res
+    t = time.perf_counter()
+    try:
         vox = voxelize(mesh.vertices, mesh.faces, spec.voxels.resolution, spec.voxels.close_holes)
-        times["voxelize"] = time.perf_counter() - t
         if not vox.any():
             raise meshes.MeshError("voxelises to an empty grid")
         # ShapeNet's own solid voxels, where shipped: how well ours agree.
-        res.binvox = binvox.agreement_for(spec, info, scale, translation, vox)
+        res.binvox = binvox.agreement_for(spec, model.info, model.scale, model.translation, vox)
     except meshes.MeshError as e:
         res.error, res.file = e.reason, e.file or ref.path
         return res
     except (ValueError, IndexError) as e:
         res.error, res.file = f"{type(e).__name__}: {e}", ref.path
         return res
+    res.times["voxelize"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    c, img, light = spec.camera, spec.image, spec.lighting
-    azs, els, K, Rs, ts = view_cameras(spec, ref.model_id)
-    rgb, mask, depth = renderer.render_images(
-        mesh, K, Rs, ts, background=img.background, ambient=light.ambient,
-        key_intensity=light.key_intensity, fill_intensity=light.fill_intensity,
-        znear=c.znear, zfar=c.distance + 1.0)
-    # Check what is stored: the 8-bit mask.
-    mask = (np.rint(mask * 255) / 255).astype(np.float32)
-    times["render"] = time.perf_counter() - t
-
-    t = time.perf_counter()
+    img = spec.image
+    azs, els, K, Rs, ts = model.cameras
+    rgb, mask, depth = model.images
     iou, cov = agree.agreements(mask, agree.voxel_silhouettes(vox, K, Rs, ts, img.size,
                                                               img.supersample))
     res.iou = [round(float(x), 4) for x in iou]
     res.coverage = [round(float(x), 4) for x in cov]
     res.flagged = bool(np.median(res.iou) < spec.agreement.min_iou
                        or np.median(res.coverage) < spec.agreement.min_coverage)
-    times["agreement"] = time.perf_counter() - t
+    res.times["agreement"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    scale, translation = model.scale, model.translation
     meta = {
-        "model_id": ref.model_id, "category": ref.category, "split": split,
-        **info,
+        "model_id": ref.model_id, "category": ref.category, "split": res.split,
+        **model.info,
         "normalization": {"scale": float(scale), "translation": [float(x) for x in translation],
                           "note": "x_object = scale * x_source + translation"},
         "n_views": len(Rs), "image_size": img.size, "voxel_resolution": spec.voxels.resolution,
@@ -136,7 +182,7 @@ def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) ->
     views = [{"rgb": rgb[v], "mask": mask[v], "depth": depth[v], "azimuth_deg": azs[v],
               "elevation_deg": els[v], "K": K, "R": Rs[v], "t": ts[v]} for v in range(len(Rs))]
     res.files = shards.encode_sample(ref.model_id, vox, views, meta)
-    times["encode"] = time.perf_counter() - t
+    res.times["encode"] = time.perf_counter() - t
     return res
 
 
