@@ -166,6 +166,12 @@ _KEY_LOCAL = _light_local((0.45, -0.6, -1.0))
 _FILL_LOCAL = _light_local((-0.8, 0.1, -1.0))
 
 
+def light_poses(camera_pose):
+    """(4, 4) world poses of the key and the fill light for a camera pose
+    (:func:`s3d_data.cameras.opengl_pose`); each shines along its -z."""
+    return camera_pose @ _KEY_LOCAL, camera_pose @ _FILL_LOCAL
+
+
 # Open renderers of this process per backend (see Renderer.close).
 _LIVE = {"egl": 0, "osmesa": 0}
 
@@ -290,7 +296,7 @@ class Renderer:
         node = scene.add(pr.Mesh.from_trimesh(mesh, smooth=smooth))
         camera = pr.IntrinsicsCamera(Ks[0, 0], Ks[1, 1], Ks[0, 2], Ks[1, 2], znear=znear, zfar=zfar)
         scene.add(camera)
-        lights = ((_KEY_LOCAL, float(key_intensity)), (_FILL_LOCAL, float(fill_intensity)))
+        intensities = (float(key_intensity), float(fill_intensity))
         # real meshes have flipped faces: no culling
         flags = pr.RenderFlags.SKIP_CULL_FACES | pr.RenderFlags.OFFSCREEN
         colors = np.empty((len(Rs), side, side, 4), np.uint8)
@@ -310,7 +316,7 @@ class Renderer:
                 # (the light counts are constants of the shader: _SCENE_LIGHTS).
                 program._bind()
                 program.set_uniform("ambient_light", scene.ambient_light)
-                for k, (_, intensity) in enumerate(lights):
+                for k, intensity in enumerate(intensities):
                     program.set_uniform(f"directional_lights[{k}].color", np.ones(3))
                     program.set_uniform(f"directional_lights[{k}].intensity", intensity)
             GL.glClearColor(*scene.bg_color)
@@ -324,10 +330,8 @@ class Renderer:
                     program.set_uniform("V", V)
                     program.set_uniform("P", P)
                     program.set_uniform("cam_pos", pose[:3, 3])
-                    for k, (local, _) in enumerate(lights):
-                        # A light shines along -z of its pose (pyrender's convention).
-                        program.set_uniform(f"directional_lights[{k}].direction",
-                                            -(pose @ local)[:3, 2])
+                    for k, light in enumerate(light_poses(pose)):
+                        program.set_uniform(f"directional_lights[{k}].direction", -light[:3, 2])
                     gl._bind_and_draw_primitive(primitive=primitive, pose=model,
                                                 program=program, flags=flags)
                     gl._reset_active_textures()
