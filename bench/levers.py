@@ -109,7 +109,7 @@ def stages(base, models, real, repeats, label):
     before = old_render.Renderer(spec.image.size, ss, "egl")
     # --base's path with only the shader's light counts made constants.
     shader = old_render.Renderer(spec.image.size, ss, "egl")
-    shader._gl._renderer._program_cache = render._scene_shaders(shader._pr)
+    shader._gl._renderer._program_cache = render._scene_shaders()
     ours = render.Renderer(spec.image.size, ss, "egl")
 
     def run(fn):

@@ -134,9 +134,9 @@ _SCENE_LIGHTS = {"i < n_directional_lights": "i < 2", "i < n_point_lights": "i <
                  "i < n_spot_lights": "i < 0"}
 
 
-def _scene_shaders(pyrender):
+def _scene_shaders():
     """A pyrender shader cache whose mesh shader is specialised to our lights."""
-    from pyrender.shader_program import ShaderProgramCache
+    from pyrender.shader_program import ShaderProgramCache  # pyrender is loaded by _pyrender
 
     class SceneShaders(ShaderProgramCache):
         def get_program(self, vertex_shader, fragment_shader, geometry_shader=None,
@@ -210,7 +210,7 @@ class Renderer:
             raise RenderError(f"could not start a {self.backend} GL context: {e}. "
                               f"Check {GL_PACKAGES} and run `s3d-data doctor`.") from None
         _LIVE[self.backend] += 1
-        self._gl._renderer._program_cache = _scene_shaders(self._pr)
+        self._gl._renderer._program_cache = _scene_shaders()
         from OpenGL import GL  # bound by _pyrender above, after the backend was chosen
         self.gl_renderer = GL.glGetString(GL.GL_RENDERER).decode()
 
@@ -287,6 +287,7 @@ class Renderer:
         as its ``render`` uses them; its per-call scene walk, the copy between
         framebuffers and the per-view depth conversion are left out.
         """
+        # Bound by _pyrender, after the backend was chosen.
         from OpenGL import GL
         from pyrender.constants import ProgramFlags
         pr = self._pr
