@@ -28,7 +28,7 @@ CONFIG ?= cpu
 STEPS ?=
 DEVICE ?= auto
 
-.PHONY: install test render meanshape inspect doctor bench-render bench-voxelize bench-train clean gl-libs demo reproduce
+.PHONY: install test render meanshape inspect doctor bench-render bench-blender bench-levers bench-voxelize bench-train clean gl-libs demo reproduce
 
 install: $(VENV)/.installed
 
@@ -86,10 +86,17 @@ doctor: install
 
 # Real meshes for the benchmark, where this checkout has them beside it.
 REAL ?= $(wildcard ../shared/meshes/chair)
-BENCH_MODELS ?= 16
+BENCH_MODELS ?= 30
 
 bench-render: install
-	$(BIN)/python bench/render.py --models $(BENCH_MODELS) $(if $(REAL),--real $(REAL))
+	$(BIN)/python bench/render.py --models $(BENCH_MODELS) $(if $(REAL),--real $(REAL)) --profile
+
+# Against Blender's Cycles (skips when blender is not on PATH).
+bench-blender: install
+	$(BIN)/python bench/blender.py --models $(BENCH_MODELS)
+
+bench-levers: install
+	$(BIN)/python bench/levers.py --stages --runs $(if $(REAL),--real $(REAL))
 
 bench-voxelize: install
 	$(BIN)/python bench/voxelize.py --models 4 $(if $(REAL),--real $(REAL))

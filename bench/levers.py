@@ -18,10 +18,9 @@ equal bit for bit):
   models (decoded values are equal; bytes per model given).
 
 --runs (whole ``render_dataset`` calls, wall seconds, best of --repeats,
---run-models mugs, variants alternating): with 1 and 2 workers, ours against
-no numpy thread beside the GL thread, llvmpipe rendering in the calling
-thread (LP_NUM_THREADS=0) and, with 2 workers, BLAS/OpenMP pools of 2
-threads per worker instead of 1.
+--run-models mugs, variants alternating, 2 workers): ours against llvmpipe
+rendering in the calling thread (LP_NUM_THREADS=0) and against BLAS/OpenMP
+pools of 2 threads per worker instead of 1.
 
 --base is a git revision of this repository (the code before the levers).
 """
@@ -216,49 +215,44 @@ def stages(base, models, real, repeats, label):
 
 
 RUNNER = """
-import os, sys, tempfile, time
+import sys, tempfile, time
 sys.path.insert(0, {root!r})
-from s3d_data import dataset, executors
+from s3d_data import dataset
 from s3d_data.pipeline import resolve_spec
 from s3d_data.specs import load_spec
 if __name__ == "__main__":
-    make = executors.make_executor
-    dataset.make_executor = lambda *a, **k: make(*a, **dict(k, overlap={overlap}))
     spec = resolve_spec(load_spec({spec!r}), limit={models})
     t = time.perf_counter()
-    s = dataset.render_dataset(spec, tempfile.mkdtemp(prefix="s3d-lever-"), workers={workers},
-                               backend="egl", progress=False)
+    dataset.render_dataset(spec, tempfile.mkdtemp(prefix="s3d-lever-"), workers={workers},
+                           backend="egl", progress=False)
     print(time.perf_counter() - t)
 """
-
-
 _BLAS2 = {"OMP_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}
-RUN_VARIANTS = [  # (workers, overlap, extra environment, label)
-    (1, True, {}, "ours"), (1, False, {}, "no numpy thread beside GL"),
-    (1, True, {"LP_NUM_THREADS": "0"}, "LP_NUM_THREADS=0"),
-    (2, True, {}, "ours"), (2, False, {}, "no numpy thread beside GL"),
-    (2, True, {"LP_NUM_THREADS": "0"}, "LP_NUM_THREADS=0"),
-    (2, True, _BLAS2, "BLAS/OpenMP threads: 2 per worker"),
+RUN_VARIANTS = [  # (workers, extra environment, label)
+    (2, {}, "ours"), (2, {"LP_NUM_THREADS": "0"}, "LP_NUM_THREADS=0 (not kept)"),
+    (2, _BLAS2, "BLAS/OpenMP pools of 2 threads per worker (ours: 1)"),
 ]
 
 
 def runs(models, repeats):
+    """Whole render_dataset calls of the RUN_VARIANTS, alternating; best wall seconds."""
     import shutil
     best = [float("inf")] * len(RUN_VARIANTS)
     for _ in range(repeats):
-        for k, (w, overlap, extra, _) in enumerate(RUN_VARIANTS):
-            code = RUNNER.format(root=str(ROOT), overlap=overlap, models=models, workers=w,
+        for k, (w, extra, _) in enumerate(RUN_VARIANTS):
+            code = RUNNER.format(root=str(ROOT), models=models, workers=w,
                                  spec=str(ROOT / "render_specs" / "mug.toml"))
             out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                  env=dict(os.environ, **extra))
             if out.returncode != 0:
                 raise RuntimeError(out.stderr[-2000:])
             best[k] = min(best[k], float(out.stdout.split()[-1]))
+            print(f"# {RUN_VARIANTS[k][2]}: {float(out.stdout.split()[-1]):.2f} s", flush=True)
     for path in Path(tempfile.gettempdir()).glob("s3d-lever-*"):
         shutil.rmtree(path, ignore_errors=True)
     rows = []
-    for k, (w, overlap, extra, label) in enumerate(RUN_VARIANTS):
-        ref = best[RUN_VARIANTS.index(next(v for v in RUN_VARIANTS if v[0] == w))]
+    for k, (w, _, label) in enumerate(RUN_VARIANTS):
+        ref = best[next(i for i, v in enumerate(RUN_VARIANTS) if v[0] == w)]
         rows.append(f"| {w} | {label} | {best[k]:.2f} | {models / best[k]:.2f} | {ref / best[k]:.2f} |")
         print(rows[-1], flush=True)
     return rows

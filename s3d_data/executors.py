@@ -16,14 +16,11 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
-import threading
 import time
-import traceback
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from multiprocessing.connection import wait
 
-from .pipeline import ModelResult, finish_model, process_model, render_model, split_of
+from .pipeline import ModelResult, process_model, split_of
 from .render import Renderer, RenderError
 from .specs import spec_from_dict
 
@@ -40,38 +37,15 @@ def _timeout_result(ref, spec, reason):
                        file=ref.path)
 
 
-def _worker_main(conn, spec_dict, backend, overlap):
-    """Worker process: start GL, then process refs until told to stop.
-
-    With ``overlap`` the numpy half of a model (finish_model) runs in a
-    second thread while this one, which owns the GL context, renders the
-    next model; the parent keeps up to two models in flight here.
-    """
+def _worker_main(conn, spec_dict, backend):
+    """Worker process: start GL, then process refs until told to stop."""
     try:
         spec = spec_from_dict(spec_dict)
         renderer = Renderer(spec.image.size, spec.image.supersample, backend)
     except Exception as e:  # reported to the parent, which stops the run
         conn.send(("init-error", f"{type(e).__name__}: {e}"))
         return
-    lock = threading.Lock()
-
-    def send(msg):
-        with lock:
-            conn.send(msg)
-
-    def finish(index, rendered):
-        try:
-            send(("result", index, finish_model(rendered)))
-        except BaseException:
-            # As an uncaught error in the main thread would: the worker dies
-            # and the parent rejects the model.
-            traceback.print_exc()
-            os._exit(1)
-
-    helper = None
-    if overlap:
-        helper = ThreadPoolExecutor(1, thread_name_prefix="finish")
-    send(("ready", renderer.gl_renderer))
+    conn.send(("ready", renderer.gl_renderer))
     while True:
         try:
             msg = conn.recv()
@@ -80,18 +54,11 @@ def _worker_main(conn, spec_dict, backend, overlap):
         if msg is None:
             break
         index, ref = msg
-        send(("start", index))  # the time limit counts from here
         try:
-            rendered = render_model(ref, spec, renderer)
+            conn.send(("result", index, process_model(ref, spec, renderer)))
         except RenderError as e:
-            send(("init-error", str(e)))
+            conn.send(("init-error", str(e)))
             break
-        if helper is None:
-            finish(index, rendered)
-        else:
-            helper.submit(finish, index, rendered)
-    if helper is not None:
-        helper.shutdown(wait=True)
     renderer.close()
 
 
@@ -113,15 +80,14 @@ def _thread_limits():
 
 
 class _Worker:
-    def __init__(self, ctx, spec_dict, backend, overlap):
+    def __init__(self, ctx, spec_dict, backend):
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, spec_dict, backend, overlap),
-                                daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, spec_dict, backend), daemon=True)
         with _thread_limits():
             self.proc.start()
         child.close()
-        self.tasks = {}       # index -> (ref, start time) in flight
-        self.solo = False     # running a model alone, to tell which one kills workers
+        self.task = None      # (index, ref) in progress
+        self.started = 0.0
         self.ready = False
 
     def kill(self):
@@ -132,15 +98,10 @@ class _Worker:
 
 
 class LocalExecutor:
-    """``workers`` processes on this machine, each with one GL context.
+    """``workers`` processes on this machine, each with one GL context."""
 
-    overlap: run each worker's numpy half of a model beside the GL half of
-    the next (two models in flight per worker).
-    """
-
-    def __init__(self, spec, backend: str, workers: int = 1, overlap: bool = True):
+    def __init__(self, spec, backend: str, workers: int = 1):
         self.spec, self.backend, self.n = spec, backend, max(1, int(workers))
-        self.overlap = bool(overlap)
         self.gl_renderer = None
 
     def map(self, refs):
@@ -151,28 +112,18 @@ class LocalExecutor:
         spec_dict = self.spec.to_dict()
         ctx = mp.get_context("spawn")
         limit = self.spec.source.time_limit_s
-        depth = 2 if self.overlap else 1
-        workers = [_Worker(ctx, spec_dict, self.backend, self.overlap)
-                   for _ in range(min(self.n, len(refs)))]
+        workers = [_Worker(ctx, spec_dict, self.backend) for _ in range(min(self.n, len(refs)))]
         todo = deque(enumerate(refs))
-        solo = deque()  # models in flight when a worker died: retried one at a time
         done, next_out = {}, 0
         try:
             while next_out < len(refs):
                 for w in workers:
-                    if not w.ready or w.solo:
-                        continue
-                    if solo:
-                        # Suspects first, each on a worker of its own.
-                        if not w.tasks:
-                            self._give(w, solo.popleft(), alone=True)
-                        continue
-                    while (len(w.tasks) < depth and todo
-                           and todo[0][0] < next_out + _AHEAD * len(workers)):
-                        self._give(w, todo.popleft())
+                    if w.ready and w.task is None and todo and todo[0][0] < next_out + _AHEAD * len(workers):
+                        w.task = todo.popleft()
+                        w.started = time.monotonic()
+                        w.conn.send(w.task)
                 ready = wait([w.conn for w in workers], timeout=1.0)
-                now = time.monotonic()
-                for k, w in enumerate(workers):
+                for w in list(workers):
                     if w.conn in ready:
                         try:
                             msg = w.conn.recv()
@@ -181,21 +132,18 @@ class LocalExecutor:
                         if msg[0] == "ready":
                             w.ready = True
                             self.gl_renderer = msg[1]
-                        elif msg[0] == "start":
-                            w.tasks[msg[1]] = (w.tasks[msg[1]][0], time.monotonic())
                         elif msg[0] == "result":
                             done[msg[1]] = msg[2]
-                            w.tasks.pop(msg[1], None)
-                            w.solo = False
+                            w.task = None
                         elif msg[0] == "init-error":
                             raise RenderError(f"a render worker could not start: {msg[1]}")
                         else:
-                            workers[k] = self._replace(ctx, spec_dict, w, done, todo, solo, None)
-                        continue
-                    late = [i for i, (_, start) in w.tasks.items()
-                            if start is not None and now - start > limit]
-                    if late:
-                        workers[k] = self._replace(ctx, spec_dict, w, done, todo, solo, late[0])
+                            workers[workers.index(w)] = self._replace(
+                                ctx, spec_dict, w, done, "worker process died "
+                                f"(exit code {w.proc.exitcode}) while processing this model")
+                    elif w.task is not None and time.monotonic() - w.started > limit:
+                        workers[workers.index(w)] = self._replace(
+                            ctx, spec_dict, w, done, f"took longer than the time limit of {limit:g} s")
                 while next_out in done:
                     yield done.pop(next_out)
                     next_out += 1
@@ -209,50 +157,15 @@ class LocalExecutor:
                 w.proc.join(2)
                 w.kill()
 
-    @staticmethod
-    def _give(w, task, alone=False):
-        index, ref = task
-        w.tasks[index] = (ref, None)  # started when the worker says so
-        w.solo = alone
-        w.conn.send(task)
-
-    def _replace(self, ctx, spec_dict, w, done, todo, solo, late):
-        """A new worker for ``w``, which died or ran past the time limit with
-        model ``late``; what it had in flight is rejected or given out again."""
-        w.kill()
-        if not w.ready:
+    def _replace(self, ctx, spec_dict, w, done, reason):
+        if w.task is not None:
+            index, ref = w.task
+            done[index] = _timeout_result(ref, self.spec, reason)
+        elif not w.ready:
+            w.kill()
             raise RenderError(f"a render worker died while starting GL (exit code {w.proc.exitcode})")
-        rejected, again, alone = sort_out_lost(
-            {i: start is not None for i, (_, start) in w.tasks.items()}, late,
-            self.spec.source.time_limit_s, w.proc.exitcode)
-        for index, reason in rejected.items():
-            done[index] = _timeout_result(w.tasks[index][0], self.spec, reason)
-        todo.extendleft(reversed([(i, w.tasks[i][0]) for i in again]))
-        solo.extend((i, w.tasks[i][0]) for i in alone)
-        return _Worker(ctx, spec_dict, self.backend, self.overlap)
-
-
-def sort_out_lost(started, late, limit, exitcode):
-    """The models a lost worker had in flight: which are rejected, which go
-    back in line, which run again each on a worker of its own.
-
-    started: {index: whether the worker had begun it}; late: the index that
-    ran past the time limit of ``limit`` seconds, or None if the worker died
-    (with ``exitcode``).  Returns ({index: reason} rejected, [indices] to
-    give out again first, [indices] to retry alone).  A model that ran late
-    is rejected and the others did nothing wrong; of the models a dead
-    worker had begun, one alone is the cause, and of two or more it is not
-    known which, so each runs again alone.
-    """
-    if late is not None:
-        reason = f"took longer than the time limit of {limit:g} s"
-        return {late: reason}, sorted(i for i in started if i != late), []
-    begun = sorted(i for i, yes in started.items() if yes)
-    waiting = sorted(i for i, yes in started.items() if not yes)
-    if len(begun) == 1:
-        reason = f"worker process died (exit code {exitcode}) while processing this model"
-        return {begun[0]: reason}, waiting, []
-    return {}, waiting, begun
+        w.kill()
+        return _Worker(ctx, spec_dict, self.backend)
 
 
 class RayExecutor:
@@ -340,13 +253,12 @@ class RayExecutor:
                 ray.kill(a)
 
 
-def make_executor(kind: str, spec, backend: str, workers: int = 1, address: str | None = None,
-                  overlap: bool = True):
-    """``local`` or ``ray`` executor for ``spec`` (overlap: see LocalExecutor)."""
+def make_executor(kind: str, spec, backend: str, workers: int = 1, address: str | None = None):
+    """``local`` or ``ray`` executor for ``spec``."""
     if kind == "local":
         if address:
             raise ValueError("--address is for --executor ray")
-        return LocalExecutor(spec, backend, workers, overlap)
+        return LocalExecutor(spec, backend, workers)
     if kind == "ray":
         return RayExecutor(spec, backend, workers, address)
     raise ValueError(f"unknown executor {kind!r}; choose local or ray")

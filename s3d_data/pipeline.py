@@ -84,7 +84,7 @@ def process_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) ->
 class RenderedModel:
     """A model between the two halves of :func:`process_model`: what the GL
     context made of it (:func:`render_model`), before the numpy work on it
-    (:func:`finish_model`), which may run in another thread."""
+    (:func:`finish_model`); the render benchmark profiles the halves."""
 
     spec: RenderSpec
     ref: sources.MeshRef

@@ -116,18 +116,3 @@ def test_model_over_the_time_limit_is_rejected_and_the_run_goes_on(tmp_path):
     assert list(m["models"]) == ["small"]
     assert m["rejected"] == [{"model_id": "big", "file": "big.ply",
                               "reason": "took longer than the time limit of 4 s"}]
-
-
-def test_models_of_a_lost_worker_are_sorted_out():
-    from s3d_data.executors import sort_out_lost
-    # Past the time limit: that model is rejected, the others go back in line.
-    rejected, again, alone = sort_out_lost({3: True, 4: True, 5: False}, 3, 4.0, None)
-    assert rejected == {3: "took longer than the time limit of 4 s"} and again == [4, 5] and alone == []
-    # Died with one model begun: that one; the waiting one is innocent.
-    rejected, again, alone = sort_out_lost({7: True, 8: False}, None, 4.0, -9)
-    assert rejected == {7: "worker process died (exit code -9) while processing this model"}
-    assert again == [8] and alone == []
-    # Died with two begun (one rendering, one finishing): each runs again alone.
-    assert sort_out_lost({7: True, 8: True}, None, 4.0, -11) == ({}, [], [7, 8])
-    # A model retried alone that kills its worker again is rejected.
-    assert list(sort_out_lost({8: True}, None, 4.0, -11)[0]) == [8]
