@@ -18,8 +18,8 @@ writes, measured in the same run, on the same meshes, with the same outputs.
   check the baselines do not do, shards with meta and manifest.
 
 Everything is timed around the whole call (worker start-up, listing and the
-manifest included); each row also gives the CPU seconds per model (user +
-system of the process and its children).  The stage columns are seconds per
+manifest included); the baselines' and the profile's rows also give the CPU
+seconds per model (user + system, llvmpipe's threads included).  The stage columns are seconds per
 model: ours summed over its workers (from the run's stage timers), the
 baseline's from its own timers.  ``--profile`` adds ours in one process (one
 renderer, no executor) with each stage's wall and CPU seconds per model.
@@ -247,11 +247,13 @@ def ours(backend: str, models: int, real: str | None, workers: int) -> dict:
     from s3d_data.dataset import render_dataset
     spec = _spec(models, real)
     out = Path(tempfile.mkdtemp(prefix="s3d-ours-"))
-    cpu0, start = _cpu_seconds(), time.perf_counter()
+    start = time.perf_counter()
     s = render_dataset(spec, out, workers=workers, backend=backend, progress=False)
-    seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu0
+    seconds = time.perf_counter() - start
     shutil.rmtree(out, ignore_errors=True)
-    return {"models": s.models, "views": s.views, "seconds": seconds, "cpu": cpu, "times": s.times,
+    # The workers are children of multiprocessing's fork server, not of this
+    # process: their CPU time is not this process's to count.
+    return {"models": s.models, "views": s.views, "seconds": seconds, "cpu": None, "times": s.times,
             "rejected": len(s.rejected)}
 
 
@@ -302,9 +304,10 @@ def main():
     def row(label, backend, name, r, base):
         rate = r["models"] / r["seconds"]
         ratio = rate / (base["models"] / base["seconds"]) if base else 1.0
+        cpu = f"{r['cpu'] / max(1, r['models']):.3f}" if r["cpu"] is not None else "–"
         rows.append({"meshes": label, "backend": backend, "pipeline": name, "ratio": ratio, **r})
         print(f"| {label} | {backend} | {name} | {rate:.3f} | {r['views'] / r['seconds']:.1f} | "
-              f"{ratio:.2f} | {r['cpu'] / max(1, r['models']):.3f} | {_stages(r)} |", flush=True)
+              f"{ratio:.2f} | {cpu} | {_stages(r)} |", flush=True)
 
     sets = [("procedural mugs", None)] + ([(f"real: {Path(args.real).name}", args.real)] if args.real else [])
     for label, real in sets:

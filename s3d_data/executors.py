@@ -79,6 +79,15 @@ def _thread_limits():
                 os.environ[k] = v
 
 
+def _context():
+    """Workers start from a fork server that has imported the pipeline's
+    modules once, instead of each importing them for seconds; GL is not
+    among them, so each worker still binds its own platform."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["s3d_data.pipeline"])
+    return ctx
+
+
 class _Worker:
     def __init__(self, ctx, spec_dict, backend):
         self.conn, child = ctx.Pipe()
@@ -110,7 +119,7 @@ class LocalExecutor:
         if not refs:
             return
         spec_dict = self.spec.to_dict()
-        ctx = mp.get_context("spawn")
+        ctx = _context()
         limit = self.spec.source.time_limit_s
         workers = [_Worker(ctx, spec_dict, self.backend) for _ in range(min(self.n, len(refs)))]
         todo = deque(enumerate(refs))
