@@ -13,6 +13,7 @@ a mesh library), is rejected with that reason and the worker is replaced.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import time
@@ -26,6 +27,9 @@ from .specs import spec_from_dict
 # Models handed out ahead of the oldest unfinished one, per worker: bounds the
 # results held back for ordering.
 _AHEAD = 4
+# Each worker process is one compute thread of the run: BLAS and OpenMP
+# pools of their own would only contend with the other workers.
+_THREAD_LIMITS = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def _timeout_result(ref, spec, reason):
@@ -58,11 +62,38 @@ def _worker_main(conn, spec_dict, backend):
     renderer.close()
 
 
+@contextlib.contextmanager
+def _thread_limits():
+    """Children started inside inherit one-thread BLAS/OpenMP defaults
+    (variables the user set are kept)."""
+    saved = {k: os.environ.get(k) for k in _THREAD_LIMITS}
+    for k, v in _THREAD_LIMITS.items():
+        os.environ.setdefault(k, v)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _context():
+    """Workers start from a fork server that has imported the pipeline's
+    modules once, instead of each importing them for seconds; GL is not
+    among them, so each worker still binds its own platform."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["s3d_data.pipeline"])
+    return ctx
+
+
 class _Worker:
     def __init__(self, ctx, spec_dict, backend):
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child, spec_dict, backend), daemon=True)
-        self.proc.start()
+        with _thread_limits():
+            self.proc.start()
         child.close()
         self.task = None      # (index, ref) in progress
         self.started = 0.0
@@ -88,7 +119,7 @@ class LocalExecutor:
         if not refs:
             return
         spec_dict = self.spec.to_dict()
-        ctx = mp.get_context("spawn")
+        ctx = _context()
         limit = self.spec.source.time_limit_s
         workers = [_Worker(ctx, spec_dict, self.backend) for _ in range(min(self.n, len(refs)))]
         todo = deque(enumerate(refs))
