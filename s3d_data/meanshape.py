@@ -51,6 +51,58 @@ def mean_shape(grids):
     return acc.value()
 
 
+MIRROR_MIN_IOU = 0.9
+"""A category has a mirror plane where its mean shape's soft IoU with its
+mirror image about that plane reaches this."""
+MIRROR_PLANES = {"x": 0, "z": 2}
+"""The candidate planes x = 0 (left/right of a front facing -z) and z = 0
+(front/back), and the voxel axis ([x, y, z]) each flips."""
+
+
+def mirror_symmetry(meanshape, min_iou=MIRROR_MIN_IOU) -> dict:
+    """The category's mirror plane, measured on its mean shape.
+
+    meanshape: (N, N, N) float in [0, 1], indexed [x, y, z].  For each plane
+    of :data:`MIRROR_PLANES` the soft IoU sum(min(V, MV)) / sum(max(V, MV))
+    of the mean shape V with its mirror image MV; the plane is the one that
+    keeps the mean shape best, if it reaches ``min_iou``, else None.
+    Returns {"plane": "x" | "z" | None, "mirror_iou": {plane: IoU}, "min_iou"}.
+    """
+    v = np.asarray(meanshape, dtype=np.float64)
+    ious = {}
+    for name, axis in MIRROR_PLANES.items():
+        m = np.flip(v, axis)
+        union = np.maximum(v, m).sum()
+        ious[name] = round(float(np.minimum(v, m).sum() / union) if union > 0 else 1.0, 4)
+    best = max(ious, key=ious.get)
+    return {"plane": best if ious[best] >= min_iou else None, "mirror_iou": ious,
+            "min_iou": float(min_iou)}
+
+
+def shape_basis(grids, meanshape, k: int) -> np.ndarray:
+    """The category's first ``k`` modes of shape: principal components of
+    voxel grids about the mean shape, each scaled by its standard deviation
+    over the grids, so that a grid's coefficients c (projection on a mode
+    divided by its squared norm) have unit variance.
+
+    grids: (M, N, N, N) bool (the train split's voxels); meanshape: (N, N, N)
+    float, their mean.  Returns (min(k, M), N, N, N) float32 B with
+    V ~ meanshape + sum_k c_k B_k; the sign of each mode is fixed (its
+    largest entry positive), so the same grids give the same bytes.
+    """
+    g = np.asarray(grids)
+    n = g.shape[-1]
+    X = g.reshape(len(g), -1).astype(np.float64) - np.asarray(meanshape, np.float64).reshape(1, -1)
+    # The modes from the small M x M Gram matrix: M is far below N^3.
+    w, U = np.linalg.eigh(X @ X.T)
+    order = np.argsort(w)[::-1][:min(int(k), len(g))]
+    w, U = np.clip(w[order], 0.0, None), U[:, order]
+    modes = (U.T @ X) / np.sqrt(np.maximum(w, 1e-12))[:, None]      # unit-norm directions
+    modes *= np.where(np.abs(modes.max(1)) >= np.abs(modes.min(1)), 1.0, -1.0)[:, None]
+    B = modes * np.sqrt(w / len(g))[:, None]
+    return B.reshape(-1, n, n, n).astype(np.float32)
+
+
 def occupancy_surface(grid, level=0.5):
     """Marching-cubes surface of an occupancy grid in the object frame.
 
@@ -106,11 +158,13 @@ def render_turntable(vertices, faces, backend="auto", views=4, size=128, elevati
 # ---------------------------------------------------------------- files
 
 def write_meanshape(dataset_dir: Path, mean: MeanShapeAccumulator) -> dict:
-    """Write ``meanshape.npy`` atomically; returns its manifest entry."""
-    data = shards.encode_npy(mean.value())
+    """Write ``meanshape.npy`` atomically; returns its manifest entry, with
+    the category's mirror plane (:func:`mirror_symmetry`, ``symmetry``)."""
+    value = mean.value()
+    data = shards.encode_npy(value)
     atomic_write_bytes(Path(dataset_dir) / MEANSHAPE, data)
     return {"path": MEANSHAPE, "train_models": mean.count,
-            "sha256": hashlib.sha256(data).hexdigest()}
+            "sha256": hashlib.sha256(data).hexdigest(), "symmetry": mirror_symmetry(value)}
 
 
 def meanshape_dataset(dataset_dir, backend: str = "auto", views: int = 4) -> dict:

@@ -58,12 +58,17 @@ class ModelConfig(_Config):
     image, and a selector (M logits, trained with cross-entropy to pick the
     best) chooses the one used at test time.  This is the remedy for the pose
     collapse of a single regressor (note in s3d_model/trainer.py)."""
-    pose_select: str = setting("selector", choices=("selector", "silhouette"))
-    """How one of the M > 1 hypotheses is chosen at test time (validation,
+    pose_student: bool = setting(False)
+    """A student head beside the M hypotheses (as DPC): one pose regressed
+    from the code, trained to match the winning hypothesis of each training
+    image (``student_weight``); ``pose_select = "student"`` uses it."""
+    pose_select: str = setting("selector", choices=("selector", "silhouette", "student"))
+    """How the test-time pose is chosen among the M > 1 hypotheses (validation,
     prediction): ``selector``, the selector's logits (from the image alone);
     ``silhouette``, the hypothesis whose projection of a shape
     (``pose_select_shape``) best matches the input's mask
-    (S3DNet.select_by_silhouette).  ``silhouette`` uses only the input mask,
+    (:func:`s3d_model.network.silhouette_errors`); ``student``, the student
+    head's pose (``pose_student``).  ``silhouette`` uses only the input mask,
     which a silhouette-supervised method has at test time as in training (no
     pose or 3D label); without a mask (plain ``model(rgb)``) the selector is
     used."""
@@ -79,14 +84,42 @@ class ModelConfig(_Config):
     channel follows, so len + 1 layers go from 4^3 to 4 * 2^(len+1) (32^3 for
     the default 2).  The last layer starts at zero: the first prediction is
     exactly the mean shape."""
-    residual: str = setting("clamp", choices=("clamp", "logit"))
-    """How the residual dV meets the mean shape V^: ``clamp`` is the paper's
+    residual: str = setting("clamp", choices=("clamp", "logit", "add"))
+    """How the residual dV meets the mean shape V^: ``clamp`` is
     V = clamp(V^ + dV, 0, 1) (gradients stop where the sum is outside [0, 1]);
     ``logit`` is V = sigmoid(logit(V^) + dV) with V^ clipped to [0.01, 0.99]
-    (always differentiable, dV in logit units)."""
+    (always differentiable, dV in logit units); ``add`` is the paper's
+    equation 1 as written, V = V^ + dV, unbounded."""
     residual_bound: float = setting(0.0, 0.0, 100.0)
     """When > 0, dV = residual_bound * tanh(raw): the decoder can move the mean
     shape at most this far, so it cannot absorb the pose.  0 = unbounded."""
+    residual_upsample: int = setting(1, choices=(1, 2, 4, 8), kind=int)
+    """The decoder makes its residual on a grid this many times coarser per
+    side (fewer up-convolutions), trilinearly upsampled to the mean shape's
+    N: a smooth residual that cannot carve one-voxel details, and a much
+    cheaper decoder.  1 = full resolution."""
+    decoder_init: str = setting("zero", choices=("zero", "default"))
+    """The decoder's last layer starts at ``zero`` (the first prediction is
+    exactly the mean shape) or at PyTorch's ``default`` initialisation."""
+    free_residual: bool = setting(True)
+    """The per-voxel residual of the 3D decoder.  With ``basis_size`` > 0 it
+    is added to the basis part, or (false) left out: the shape is then the
+    mean shape plus the basis alone."""
+    basis_size: int = setting(0, 0, 1024, kind=int)
+    """K: the residual gets a part sum_k c_k B_k in the span of the first K
+    principal components B_k of the train split's voxel grids about the mean
+    shape (each scaled so that the train shapes' coefficients have unit
+    variance; :func:`s3d_data.meanshape.shape_basis`, computed by the trainer
+    and kept in the run record), c = a linear head of the code, starting at
+    0.  A low-dimensional shape space learnt from the same data that gives the
+    mean shape: a silhouette moves the whole shape along the category's
+    modes (a wider mug is wider in depth too) instead of carving along its
+    own rays.  0 = no basis."""
+    mirror: bool = setting(False)
+    """V is made symmetric about the category's mirror plane, V = (V + M V)/2
+    (the plane x = 0 or z = 0 measured on the train split's voxels and
+    recorded in the dataset's manifest, ``symmetry``): the mirrored view is a
+    free second view.  A dataset whose category has no plane refuses it."""
     shape_prior: str = setting("meanshape", choices=("meanshape", "none"))
     """``meanshape``: V is the mean shape plus the residual (``residual``
     says how).  ``none``: the paper's ablation without the mean shape, the
@@ -121,6 +154,11 @@ class DataConfig(_Config):
     than silhouette_size, which it must divide)."""
     hypothesis_depth_samples: int = setting(16, 4, 1024)
     """Samples per ray when scoring the pose hypotheses."""
+    pose: str = setting("predicted", choices=("predicted", "true"))
+    """The camera the silhouette loss projects V through: the ``predicted``
+    pose (the method), or the ``true`` one of each view (a diagnostic that
+    splits shape from pose: what the shape learns when the pose is right;
+    needs a dataset with cameras, and trains no pose)."""
     hypothesis_shape: str = setting("predicted", choices=("predicted", "meanshape"))
     """The shape projected to score the hypotheses in training: the
     ``predicted`` V, or the ``meanshape`` (as in stage 1, where V is the mean
@@ -166,6 +204,37 @@ class TrainConfig(_Config):
     """Clip the global gradient norm to this; 0 = no clipping."""
     residual_l2: float = setting(0.0, 0.0, 1e6)
     """Weight of the penalty mean(dV^2) on the decoder's residual (stage 2)."""
+    basis_prior: float = setting(0.0, 0.0, 1e6)
+    """Weight of the Gaussian prior mean(c^2) on the basis coefficients
+    (``[model] basis_size``; unit variance over the train shapes), stage 2:
+    what a silhouette leaves free falls back towards the category's typical
+    shapes."""
+    silhouette_loss: str = setting("l2", choices=("l2", "iou", "l2+iou"))
+    """The silhouette term: ``l2``, the paper's mean squared difference;
+    ``iou``, 1 - soft IoU per image (scale-free: a small object counts as
+    much as a large one); ``l2+iou``, l2 + 0.1 iou."""
+    ray: str = setting("max", choices=("max", "drc"))
+    """How a ray's samples make its silhouette value: ``max`` (the paper:
+    only the largest sample gets a gradient) or ``drc``, the probability that
+    the ray stops, 1 - prod(1 - v) (DRC: every sample gets one)."""
+    smooth_weight: float = setting(0.0, 0.0, 1e6)
+    """Weight of a smoothness term on dV (mean squared difference of
+    neighbouring cells), stage 2."""
+    cross_weight: float = setting(0.0, 0.0, 1e6)
+    """Weight of cross-instance consistency (as UNICORN), stage 2: each
+    image's V is also projected through the pose of the batch's image whose
+    predicted shape is nearest, against that image's mask."""
+    dt_weight: float = setting(0.0, 0.0, 1e6)
+    """Weight of a distance-transform term, mean(S * D), D the distance of
+    each pixel to the mask in image sides: silhouette mass far from the mask
+    costs in proportion, which pulls a wrong pose from afar."""
+    balance_weight: float = setting(0.0, 0.0, 1e6)
+    """Balanced use of the hypotheses (as UNICORN's): when the best
+    hypothesis per image is picked, each one's error is raised by this times
+    the batch's mean error times (its recent share of wins * M - 1), so an
+    over-used hypothesis must fit clearly better to win again."""
+    student_weight: float = setting(1.0, 0.0, 1e6)
+    """Weight of the student head's regression (``[model] pose_student``)."""
     selector_weight: float = setting(0.1, 0.0, 100.0)
     """Weight of the selector's cross-entropy (pose_hypotheses > 1)."""
     log_every: int = setting(10, 1, 100_000_000)
@@ -208,6 +277,19 @@ class TrainConfig(_Config):
                 if value == "meanshape":
                     raise ConfigError(f'{key} = "meanshape" needs [model] shape_prior = '
                                       f'"meanshape", not "none"')
+        if m.pose_select == "student" and not m.pose_student:
+            raise ConfigError('[model] pose_select = "student" needs [model] pose_student = true')
+        if m.basis_size == 0 and not m.free_residual:
+            raise ConfigError("[model] free_residual = false needs basis_size > 0 (else the "
+                              "network has no shape output)")
+        if m.shape_prior == "none" and m.basis_size:
+            raise ConfigError('[model] basis_size needs shape_prior = "meanshape" (the basis '
+                              "is about the mean shape)")
+        if self.basis_prior and not m.basis_size:
+            raise ConfigError("basis_prior needs [model] basis_size > 0")
+        if 4 * 2 ** (len(m.decoder_channels) + 1) < 4 * m.residual_upsample:
+            raise ConfigError(f"[model] residual_upsample = {m.residual_upsample} is coarser "
+                              "than the decoder's first grid (4^3)")
         if scaled(m.decoder_fc, m.width) < 64:
             raise ConfigError(f"[model] decoder_fc = {m.decoder_fc} at width = {m.width:g} "
                               f"gives {scaled(m.decoder_fc, m.width)} units; it must give at "

@@ -49,6 +49,15 @@ class DatasetInfo:
     n_views: int
     image_only: bool
     meanshape: np.ndarray | None
+    symmetry: dict | None = None
+    """The manifest's ``meanshape.symmetry`` (the category's mirror plane), or
+    None where the dataset records none (image-only, or rendered before it
+    was recorded)."""
+
+    @property
+    def mirror_plane(self) -> str | None:
+        """``"x"``, ``"z"`` or None: the category's mirror plane."""
+        return (self.symmetry or {}).get("plane")
 
 
 @dataclass
@@ -166,7 +175,8 @@ def dataset_info(path, require_meanshape=True) -> DatasetInfo:
         distance=float(camera["distance"]) if camera.get("distance") else None,
         fov_deg=float(camera["fov_deg"]) if camera.get("fov_deg") else None,
         elevation_range=el, n_views=int(camera.get("n_views", 1) or 1),
-        image_only=image_only, meanshape=meanshape)
+        image_only=image_only, meanshape=meanshape,
+        symmetry=(manifest.get("meanshape") or {}).get("symmetry"))
 
 
 def choose_views(available, k, seed, model_id):

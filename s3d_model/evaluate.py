@@ -145,14 +145,15 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
     Returns dict: ``model_id`` (M,) str, ``view`` (M,) int, ``occupancy``
     (M, N, N, N) float32 (before thresholding), ``azimuth``, ``elevation``
     (M,) degrees and ``R`` (M, 3, 3) of the run's test-time choice,
-    ``hyp_R`` (M, H, 3, 3) of all hypotheses, ``R_selector`` and, with more
-    than one hypothesis, ``R_silhouette`` (the re-projection of the run's
-    ``pose_select_shape``); with poses also ``azimuth_gt``, ``elevation_gt``,
+    ``hyp_R`` (M, H, 3, 3) of all hypotheses, ``R_selector``, with more
+    than one hypothesis ``R_silhouette`` (the re-projection of the run's
+    ``pose_select_shape``), with a student head ``R_student``; with poses also
+    ``azimuth_gt``, ``elevation_gt``,
     ``R_gt``; with voxels ``gt_index`` (M,) into ``views.voxels``.
     """
     sil = "silhouette_meanshape" if model.cfg.pose_select_shape == "meanshape" else "silhouette"
     acc = {k: [] for k in ("occupancy", "azimuth", "elevation", "R", "hyp_R", "R_selector",
-                           "R_silhouette")}
+                           "R_silhouette", "R_student")}
     model.eval()
     with torch.no_grad():
         for idx in batches(len(views), batch_size):
@@ -168,6 +169,8 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
             acc["R_selector"].append(out.pose("selector")["R"].double().cpu().numpy())
             if out.hypotheses["azimuth"].shape[1] > 1:
                 acc["R_silhouette"].append(out.pose(sil)["R"].double().cpu().numpy())
+            if out.student is not None:
+                acc["R_student"].append(out.student["R"].double().cpu().numpy())
     out = {k: np.concatenate(v) for k, v in acc.items() if v}
     out["model_id"] = np.array([views.model_ids[i] for i in views.model_index.tolist()])
     out["view"] = views.view.numpy().astype(np.int64)
@@ -300,7 +303,7 @@ def shape_numbers(sub: Subject, P, PV, threshold, thresholds, val_split) -> dict
         ms_th, ms_sweep = float(threshold), {}
     P["iou"] = E.voxel_iou(P["occupancy"], gt_of_test, th)
     ms_iou = E.voxel_iou(np.broadcast_to(sub.meanshape, gt_of_test.shape), gt_of_test, ms_th)
-    return {
+    return {**_hull_numbers(sub, P, PV, thresholds, threshold), **_spread_numbers(sub, P, th),
         "iou": float(np.mean(P["iou"])), "iou_threshold": float(th),
         "iou_threshold_source": source, "iou_sweep_val": sweep,
         # the test sweep for reference only: never a threshold's choice
@@ -309,6 +312,67 @@ def shape_numbers(sub: Subject, P, PV, threshold, thresholds, val_split) -> dict
         "meanshape_iou": float(np.mean(ms_iou)), "meanshape_iou_threshold": float(ms_th),
         "meanshape_iou_sweep_val": ms_sweep,
     }
+
+
+def _first_views(P) -> list:
+    """Index of the first view of each instance in P (instances in id order)."""
+    first = {}
+    for i, g in enumerate(P["gt_index"]):
+        first.setdefault(int(g), i)
+    return [first[g] for g in sorted(first)]
+
+
+def _spread_numbers(sub: Subject, P, th) -> dict:
+    """How alike the predictions are: the mean pairwise IoU of the test
+    predictions at the threshold (one view per instance), beside the same of
+    the true shapes (the mean shape alone would score 1.0)."""
+    first = _first_views(P)
+    return {"spread_iou": E.shape_spread(P["occupancy"][first] > th),
+            "spread_iou_true": E.shape_spread(sub.test.voxels.numpy()),
+            "spread_definition": "mean voxel IoU over all pairs of test instances (their first "
+                                 "evaluated view's prediction at iou_threshold; the true voxels)"}
+
+
+def _hull_numbers(sub: Subject, P, PV, thresholds, threshold) -> dict:
+    """The single-view visual hull's IoU: the mean shape carved by each
+    view's mask through the true camera (no network), at a threshold chosen
+    on val as the network's is."""
+    def hull(views):
+        return E.visual_hull(sub.meanshape, views.mask.numpy(), views.K.numpy(),
+                             views.R.numpy(), views.t.numpy())
+
+    gt_test = sub.test.voxels.numpy()[P["gt_index"]]
+    test_hull = hull(sub.test)
+    if PV is not None and threshold is None:
+        th, _ = E.choose_threshold(hull(sub.val), sub.val.voxels.numpy()[PV["gt_index"]],
+                                   thresholds)
+    else:
+        th = float(threshold)
+    return {"visual_hull_iou": float(np.mean(E.voxel_iou(test_hull, gt_test, th))),
+            "visual_hull_threshold": float(th)}
+
+
+def _symmetry_numbers(sub: Subject, P) -> dict:
+    """The symmetry-aware pose error: per test view the smallest geodesic
+    error over the rotations the object's symmetries (its true voxels;
+    rotations about the up axis, and the mirror about the category's plane)
+    make equivalent to the true one; and the share of views whose object
+    has a symmetry besides the identity."""
+    plane = sub.info.mirror_plane
+    voxels = sub.test.voxels.numpy()
+    sets = {int(g): E.symmetry_set(voxels[int(g)], plane) for g in np.unique(P["gt_index"])}
+    err = np.array([E.symmetric_rotation_error_deg(R, Rg, sets[int(g)], plane)
+                    for R, Rg, g in zip(P["R"], P["R_gt"], P["gt_index"])])
+    P["pose_err_sym_deg"] = err
+    s = E.pose_summary(err)
+    nontrivial = np.array([len(sets[int(g)]) > 1 for g in P["gt_index"]])
+    return {"pose_sym_median_deg": s["median_deg"], "pose_sym_acc_pi6": s["acc_pi6"],
+            "pose_symmetric_views_frac": float(nontrivial.mean()),
+            "pose_sym_definition": f"min over the object's symmetries (voxel IoU >= "
+                                   f"{E.SYMMETRY_MIN_IOU} after a rotation about +y by a multiple "
+                                   f"of {E.SYMMETRY_STEP_DEG:g} deg, or after the mirror about "
+                                   "the category's plane composed with one)",
+            "mirror_plane": plane}
 
 
 def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
@@ -327,6 +391,8 @@ def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
     by = {"selector": E.pose_summary(E.rotation_error_deg(P["R_selector"], P["R_gt"]))}
     if "R_silhouette" in P:
         by["silhouette"] = E.pose_summary(E.rotation_error_deg(P["R_silhouette"], P["R_gt"]))
+    if "R_student" in P:
+        by["student"] = E.pose_summary(E.rotation_error_deg(P["R_student"], P["R_gt"]))
     if PV is not None:
         PV["pose_err_deg"] = E.rotation_error_deg(PV["R"], PV["R_gt"])
     return {
@@ -343,6 +409,7 @@ def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
                           "chosen_on": val_split if PV is not None else split},
         "constant_pose_median_deg": const["median_deg"],
         "constant_pose_acc_pi6": const["acc_pi6"],
+        **_symmetry_numbers(sub, P),
     }, el_range
 
 
@@ -436,7 +503,7 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
 # --------------------------------------------------------------------------- output
 
 _NPZ_KEYS = ("model_id", "view", "occupancy", "azimuth", "elevation", "azimuth_gt",
-             "elevation_gt", "R", "R_gt", "iou", "pose_err_deg", "hausdorff")
+             "elevation_gt", "R", "R_gt", "iou", "pose_err_deg", "pose_err_sym_deg", "hausdorff")
 
 
 def save_predictions(path, P, threshold):
@@ -450,10 +517,7 @@ def save_predictions(path, P, threshold):
 def _example_rows(P, views, threshold, n=N_EXAMPLES):
     """Rows for the picture: the first view of up to ``n`` instances spread
     over the (id-sorted) test instances."""
-    first = {}
-    for i, g in enumerate(P["gt_index"]):
-        first.setdefault(int(g), i)
-    order = [first[g] for g in sorted(first)]
+    order = _first_views(P)
     if len(order) > n:
         order = [order[int(round(k * (len(order) - 1) / (n - 1)))] for k in range(n)]
     rows = []
@@ -541,7 +605,9 @@ def _shape_tables(reports, cols, first):
     split = reports[0]["split"]
     lines = [f"### Table 1: 3D shape, mean voxel IoU ↑ ({split} split; each threshold "
              "chosen on val)", ""]
-    spec = [("Mean shape", {k: r["meanshape_iou"] for k, r in first.items()})]
+    spec = [("Mean shape", {k: r["meanshape_iou"] for k, r in first.items()}),
+            ("Single-view visual hull (mean shape carved by the mask through the true "
+             "camera; no network)", {k: r["visual_hull_iou"] for k, r in first.items()})]
     spec += [(_method(r), {r["dataset_sha256"]: r["iou"]}) for r in reports]
     lines += _value_table(cols, spec)
     thr = ", ".join(f"{r.get('label')}: {r['iou_threshold']:g}" for r in reports)
@@ -556,6 +622,12 @@ def _shape_tables(reports, cols, first):
     spec = [("Mean shape", {k: r[ms_key] for k, r in first.items()})]
     spec += [(_method(r), {r["dataset_sha256"]: r[key]}) for r in reports]
     lines += _value_table(cols, spec, 2 if has_mm else 4)
+    lines += ["", "### Table 1c: spread of the shapes, mean pairwise voxel IoU of the test "
+                  "instances (1.0: the same shape for every input)", ""]
+    spec = [("True shapes", {k: r["spread_iou_true"] for k, r in first.items()}),
+            ("Mean shape", {k: 1.0 for k in first})]
+    spec += [(_method(r), {r["dataset_sha256"]: r["spread_iou"]}) for r in reports]
+    lines += _value_table(cols, spec)
     if has_mm:
         sizes = ", ".join(f"{lab}: {first[k]['size_m']:g} m" for k, lab in cols)
         lines.append("")
@@ -595,7 +667,16 @@ def _pose_table(reports, cols, first):
     for r in reports:
         lines.append(pose_row(_method(r), {r["dataset_sha256"]: (r["pose_median_deg"],
                                                                  r["pose_acc_pi6"])}))
-    lines.append("")
+    lines += ["", f"### Table 2b: viewpoint, symmetry-aware ({reports[0]['split']} split; the "
+                  "smallest geodesic error over the rotations the object's symmetries make "
+                  "equivalent)", "", head, sep]
+    for r in reports:
+        lines.append(pose_row(_method(r), {r["dataset_sha256"]: (r["pose_sym_median_deg"],
+                                                                 r["pose_sym_acc_pi6"])}))
+    shares = ", ".join(f"{lab} {_f(100 * first[k]['pose_symmetric_views_frac'], 0)} % "
+                       f"(mirror plane: {first[k]['mirror_plane'] or 'none'})" for k, lab in cols)
+    lines += ["", f"Views whose object has a symmetry besides the identity: {shares} "
+                  f"({first[cols[0][0]]['pose_sym_definition']}).", ""]
     return lines
 
 

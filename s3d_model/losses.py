@@ -8,11 +8,18 @@ the log, plus ``azimuth`` (B,) of the hypotheses the loss used.
 ``silhouette`` (the method): the mean over pixels of the squared difference
 between the projected silhouette of V (through the predicted camera: K of
 the view scaled to ``silhouette_size``, R from the predicted (az, el),
-t = (0, 0, d)) and the input's mask, box-filtered to ``silhouette_size``.
+t = (0, 0, d)) and the input's mask, box-filtered to ``silhouette_size``
+(or 1 - soft IoU, ``silhouette_loss``; rays by max or DRC, ``ray``).
 With ``pose_hypotheses`` M > 1 the silhouette of every hypothesis is scored
 without gradients, the best one per image is projected again with gradients
-(the gradient of the min over hypotheses), and the selector learns to name
-the best (cross-entropy, ``selector_weight``).
+(the gradient of the min over hypotheses), the selector learns to name
+the best (cross-entropy, ``selector_weight``) and a student head, where
+the network has one, to regress it.  ``[data] pose = "true"`` projects
+through the true camera instead (a diagnostic; no pose is learnt).  In
+stage 2 the shape pays its penalties (``residual_l2``, ``basis_prior``,
+``smooth_weight``) and, with ``cross_weight``, each V is also scored
+against the mask of the batch's image whose shape is nearest, through that
+image's pose.
 
 ``voxels`` (the paper's "3D supervision" baseline): binary cross-entropy of
 V against the ground-truth voxels plus the squared error of the pose, (cos,
@@ -22,8 +29,10 @@ angles (best hypothesis, as above).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.ndimage import distance_transform_edt
 
 from .config import TrainConfig
 from .network import S3DNet, silhouette_errors
@@ -31,30 +40,57 @@ from .projection import camera_translation, project_silhouette
 
 
 def _shape(model: S3DNet, code, stage: int):
-    """(residual dV, V) of a code; in stage 1 without gradients."""
+    """(basis coefficients or None, residual dV, V) of a code; in stage 1
+    without gradients."""
     with torch.set_grad_enabled(stage == 2 and torch.is_grad_enabled()):
-        dv = model.residual(code)
+        coeff = model.coefficients(code) if model.basis_head is not None else None
+        dv = model.residual(code, coeff)
         V = model.compose(dv)
-    return dv, V.float()
+    return coeff, dv, V.float()
 
 
 def _best_hypotheses(model: S3DNet, pose, V, batch, cfg: TrainConfig, distance: float):
     """(B,) index of the hypothesis whose silhouette (at ``hypothesis_size``,
-    no gradients) best matches each mask."""
+    no gradients) best matches each mask; with ``balance_weight`` an
+    over-used hypothesis (its share of recent wins, ``model.usage``, above
+    1 / M) must fit better by that margin."""
     V_h = (model.meanshape.float().expand(V.shape[0], -1, -1, -1)
            if cfg.data.hypothesis_shape == "meanshape" else V.detach())
-    return silhouette_errors(V_h, batch["K"], pose["R"].detach(), distance, batch["mask"],
-                             cfg.data.hypothesis_size,
-                             cfg.data.hypothesis_depth_samples).argmin(1)
+    err = silhouette_errors(V_h, batch["K"], pose["R"].detach(), distance, batch["mask"],
+                            cfg.data.hypothesis_size, cfg.data.hypothesis_depth_samples)
+    if cfg.balance_weight <= 0:
+        return err.argmin(1)
+    m = err.shape[1]
+    best = (err + cfg.balance_weight * err.mean() * (model.usage * m - 1.0)).argmin(1)
+    with torch.no_grad():
+        model.usage.mul_(0.99).add_(0.01 * F.one_hot(best, m).float().mean(0))
+    return best
 
 
-def silhouette_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: float):
-    """Loss of a batch (supervision = silhouette) and its parts."""
-    code = model.encode(batch["rgb"])
-    dv, V = _shape(model, code, stage)
-    pose = model.pose(code.float())
+def silhouette_term(sil, mask, kind: str):
+    """The silhouette loss of (B, H, W) silhouettes against masks (``[train]
+    silhouette_loss``): ``l2``, ``iou`` (1 - soft IoU, per image) or ``l2+iou``."""
+    l2 = ((sil - mask) ** 2).mean()
+    if kind == "l2":
+        return l2
+    inter = (sil * mask).flatten(1).sum(1)
+    union = (sil + mask - sil * mask).flatten(1).sum(1).clamp_min(1e-6)
+    iou = (1.0 - inter / union).mean()
+    return iou if kind == "iou" else l2 + 0.1 * iou
+
+
+def distance_to_mask(mask):
+    """(B, H, W) distance of each pixel to the mask (>= 0.5), in image sides
+    (0 inside), for the distance-transform term; no gradients."""
+    inside = mask.detach().cpu().numpy() >= 0.5
+    d = np.stack([distance_transform_edt(~m) for m in inside]) / inside.shape[-1]
+    return torch.from_numpy(d.astype(np.float32)).to(mask.device)
+
+
+def _pose_terms(model: S3DNet, pose, batch, cfg: TrainConfig, distance: float, V, parts):
+    """(chosen hypothesis per image, the selector's and student's loss) of
+    the silhouette supervision."""
     B, m = pose["azimuth"].shape
-    parts = {}
     loss = 0.0
     if m > 1:
         best = _best_hypotheses(model, pose, V, batch, cfg, distance)
@@ -65,29 +101,99 @@ def silhouette_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance
     else:
         best = torch.zeros(B, dtype=torch.long, device=V.device)
     chosen = model.select(pose, best)
-    sil = project_silhouette(V, batch["K"], chosen["R"], camera_translation(B, distance, V.device),
-                             cfg.data.silhouette_size, cfg.data.depth_samples)
-    loss_sil = ((sil - batch["mask"]) ** 2).mean()
-    loss = loss + loss_sil
-    parts["loss_sil"] = float(loss_sil.detach())
-    if stage == 2 and cfg.residual_l2 > 0:
+    if pose["student"] is not None:
+        st = _pose_error(model, pose["student"], chosen["cos"].detach(), chosen["sin"].detach(),
+                         chosen["elevation"].detach()).mean()
+        loss = loss + cfg.student_weight * st
+        parts["student"] = float(st.detach())
+    return chosen, loss
+
+
+def _pose_error(model: S3DNet, pose, cos, sin, elevation):
+    """Squared error of a pose's (cos, sin) of the azimuth and its elevation
+    over the elevation range against target ``cos``, ``sin``, ``elevation``
+    (degrees), broadcast: (B,) for one pose, (B, M) for the hypotheses
+    against (B, 1) targets."""
+    lo, hi = model.elevation_range
+    return ((pose["cos"] - cos) ** 2 + (pose["sin"] - sin) ** 2
+            + ((pose["elevation"] - elevation) / max(float(hi - lo), 1.0)) ** 2)
+
+
+def _shape_penalties(coeff, dv, cfg: TrainConfig, parts):
+    """Stage 2's penalties on the shape: residual_l2, basis_prior, smooth_weight."""
+    loss = 0.0
+    if cfg.residual_l2 > 0:
         pen = (dv.float() ** 2).mean()
         loss = loss + cfg.residual_l2 * pen
         parts["residual_l2"] = float(pen.detach())
-    parts["azimuth"] = chosen["azimuth"].detach()
+    if cfg.basis_prior > 0:
+        prior = (coeff.float() ** 2).mean()
+        loss = loss + cfg.basis_prior * prior
+        parts["basis_prior"] = float(prior.detach())
+    if cfg.smooth_weight > 0:
+        d = dv.float()
+        smooth = sum(((d.narrow(a, 1, d.shape[a] - 1) - d.narrow(a, 0, d.shape[a] - 1)) ** 2).mean()
+                     for a in (1, 2, 3))
+        loss = loss + cfg.smooth_weight * smooth
+        parts["smooth"] = float(smooth.detach())
+    return loss
+
+
+def _cross_instance(V, R, batch, t, cfg: TrainConfig, parts):
+    """Each V against the mask of the batch's other image whose V is nearest,
+    through that image's pose (no gradient to the pose)."""
+    with torch.no_grad():
+        flat = V.detach().flatten(1)
+        dist = torch.cdist(flat, flat)
+        dist.fill_diagonal_(float("inf"))
+        j = dist.argmin(1)
+    sil = project_silhouette(V, batch["K"][j], R[j].detach(), t, cfg.data.silhouette_size,
+                             cfg.data.depth_samples, ray=cfg.ray)
+    cross = silhouette_term(sil, batch["mask"][j], cfg.silhouette_loss)
+    parts["loss_cross"] = float(cross.detach())
+    return cfg.cross_weight * cross
+
+
+def silhouette_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: float):
+    """Loss of a batch (supervision = silhouette) and its parts."""
+    code = model.encode(batch["rgb"])
+    coeff, dv, V = _shape(model, code, stage)
+    pose = model.pose(code.float())
+    B = V.shape[0]
+    parts = {}
+    if cfg.data.pose == "true":
+        loss, R, azimuth = 0.0, batch["R"], batch["azimuth"]
+    else:
+        chosen, loss = _pose_terms(model, pose, batch, cfg, distance, V, parts)
+        R, azimuth = chosen["R"], chosen["azimuth"]
+    t = camera_translation(B, distance, V.device)
+    sil = project_silhouette(V, batch["K"], R, t, cfg.data.silhouette_size,
+                             cfg.data.depth_samples, ray=cfg.ray)
+    loss_sil = silhouette_term(sil, batch["mask"], cfg.silhouette_loss)
+    loss = loss + loss_sil
+    parts["loss_sil"] = float(loss_sil.detach())
+    if cfg.dt_weight > 0:
+        dt = (sil * distance_to_mask(batch["mask"])).mean()
+        loss = loss + cfg.dt_weight * dt
+        parts["loss_dt"] = float(dt.detach())
+    if stage == 2:
+        loss = loss + _shape_penalties(coeff, dv, cfg, parts)
+        if cfg.cross_weight > 0 and B > 1:
+            loss = loss + _cross_instance(V, R, batch, t, cfg, parts)
+    parts["azimuth"] = azimuth.detach()
     return loss, parts
 
 
 def voxel_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: float):
-    """Loss of a batch (supervision = voxels): BCE on V + pose error."""
+    """Loss of a batch (supervision = voxels): BCE on V + pose error (and
+    the student head's, where the network has one, on the true pose)."""
     code = model.encode(batch["rgb"])
-    _, V = _shape(model, code, stage)
+    _, _, V = _shape(model, code, stage)
     bce = F.binary_cross_entropy(V.clamp(1e-6, 1 - 1e-6), batch["voxels"].float())
     pose = model.pose(code.float())
-    lo, hi = model.elevation_range
-    az = torch.deg2rad(batch["azimuth"])[:, None]
-    err = ((pose["cos"] - torch.cos(az)) ** 2 + (pose["sin"] - torch.sin(az)) ** 2
-           + ((pose["elevation"] - batch["elevation"][:, None]) / max(float(hi - lo), 1.0)) ** 2)
+    az = torch.deg2rad(batch["azimuth"])
+    truth = (torch.cos(az), torch.sin(az), batch["elevation"])
+    err = _pose_error(model, pose, *(x[:, None] for x in truth))
     best = err.detach().argmin(1)
     ar = torch.arange(err.shape[0], device=err.device)
     loss_pose = err[ar, best].mean()
@@ -97,6 +203,10 @@ def voxel_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: flo
         ce = F.cross_entropy(pose["logits"], best)
         loss = loss + cfg.selector_weight * ce
         parts["selector_ce"] = float(ce.detach())
+    if pose["student"] is not None:
+        st = _pose_error(model, pose["student"], *truth).mean()
+        loss = loss + cfg.student_weight * st
+        parts["student"] = float(st.detach())
     parts["azimuth"] = model.select(pose, best)["azimuth"].detach()
     return loss, parts
 

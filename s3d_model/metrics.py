@@ -36,6 +36,7 @@ import math
 import sys
 
 import numpy as np
+from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
 from s3d_data.cameras import rotation_from_angles
@@ -295,3 +296,133 @@ def grid_hausdorff(pred, target, threshold=0.5, n=DEFAULT_POINTS, seed=0):
     ``threshold`` and of ``target`` (bool voxels) at 0.5."""
     return mean_hausdorff(surface_points(pred, threshold, n, seed),
                           surface_points(np.asarray(target, np.float32), 0.5, n, seed + 1))
+
+
+# --------------------------------------------------------------------------- spread, carving
+
+def shape_spread(grids) -> float:
+    """How alike a set of shapes is: the mean voxel IoU over all pairs of
+    (M, N, N, N) bool grids (1.0 when all are the same, as the mean shape
+    given for every input; NaN for fewer than two)."""
+    g = np.asarray(grids, dtype=bool).reshape(len(grids), -1).astype(np.float32)
+    if len(g) < 2:
+        return math.nan
+    inter = g @ g.T
+    count = g.sum(1)
+    union = count[:, None] + count[None] - inter
+    iou = np.where(union > 0, inter / np.maximum(union, 1.0), 1.0)
+    return float(iou[np.triu_indices(len(g), 1)].mean())
+
+
+def cell_centres(n: int) -> np.ndarray:
+    """(n^3, 3) object-frame centres of the cells of an n^3 grid, in the
+    order of ``grid.reshape(-1)`` ([x, y, z], CONVENTIONS)."""
+    c = (np.arange(n) + 0.5) / n - 0.5
+    return np.stack(np.meshgrid(c, c, c, indexing="ij"), -1).reshape(-1, 3)
+
+
+def visual_hull(meanshape, masks, K, R, t) -> np.ndarray:
+    """The single-view visual hull of the mean shape: for each view, the mean
+    shape with every cell whose centre projects outside the view's mask
+    (below 0.5, or off the image) set to 0 -- what one silhouette tells
+    through the true camera, without learning across instances.
+
+    meanshape: (N, N, N) float in [0, 1]; masks (B, H, W) in [0, 1]; K, R
+    (B, 3, 3), t (B, 3) of the views.  Returns (B, N, N, N) float32.
+    """
+    ms = np.asarray(meanshape, dtype=np.float32)
+    n = ms.shape[0]
+    pts = cell_centres(n)
+    masks = np.asarray(masks)
+    H, W = masks.shape[-2:]
+    out = np.empty((len(masks),) + ms.shape, dtype=np.float32)
+    for i in range(len(masks)):
+        cam = pts @ np.asarray(R[i], np.float64).T + np.asarray(t[i], np.float64)
+        hom = cam @ np.asarray(K[i], np.float64).T
+        u = np.floor(hom[:, 0] / hom[:, 2]).astype(np.int64)
+        v = np.floor(hom[:, 1] / hom[:, 2]).astype(np.int64)
+        seen = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (cam[:, 2] > 0)
+        keep = np.zeros(len(pts), dtype=bool)
+        keep[seen] = masks[i][v[seen], u[seen]] >= 0.5
+        out[i] = np.where(keep.reshape(ms.shape), ms, 0.0)
+    return out
+
+
+# --------------------------------------------------------------------------- symmetry-aware pose
+
+SYMMETRY_MIN_IOU = 0.95
+"""A transform is a symmetry of an object where its voxels after the
+transform keep this IoU with themselves."""
+SYMMETRY_STEP_DEG = 15.0
+"""The rotations about the up axis tried: multiples of this (the views' azimuth step)."""
+MIRROR_FLIPS = {"x": np.diag([-1.0, 1.0, 1.0]), "z": np.diag([1.0, 1.0, -1.0])}
+"""The reflection of each mirror plane (x = 0, z = 0) in the object frame."""
+_IMAGE_FLIP = np.diag([-1.0, 1.0, 1.0])
+
+
+def rotation_about_up(angle_deg) -> np.ndarray:
+    """(3, 3) rotation by ``angle_deg`` about +y (right-handed)."""
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def transform_voxels(voxels, A) -> np.ndarray:
+    """(N, N, N) bool grid of the object ``voxels`` (bool, [x, y, z]) mapped
+    by the linear map ``A`` (3, 3) about the centre: cell c is occupied when
+    A^-1 c falls in an occupied cell (nearest cell: at 32^3 a round object
+    rotated by 30 or 45 degrees keeps an IoU of 0.955 with itself, trilinear
+    resampling erodes it to 0.948)."""
+    g = np.asarray(voxels, dtype=np.float32)
+    n = g.shape[0]
+    src = cell_centres(n) @ np.linalg.inv(A).T              # A^-1 c per cell centre
+    idx = (src + 0.5) * n - 0.5                              # continuous cell indices
+    out = map_coordinates(g, idx.T, order=0, mode="constant", cval=0.0)
+    return out.reshape(g.shape) >= 0.5
+
+
+def symmetry_set(voxels, mirror_plane=None, min_iou=SYMMETRY_MIN_IOU,
+                 step_deg=SYMMETRY_STEP_DEG) -> list:
+    """The symmetries of one object: every (angle, mirrored) whose transform
+    -- the rotation by ``angle`` degrees (a multiple of ``step_deg``) about
+    +y, after the reflection about ``mirror_plane`` when ``mirrored`` (only
+    with a plane) -- maps ``voxels`` (N, N, N) bool onto themselves with an
+    IoU of at least ``min_iou``.  Always holds (0.0, False)."""
+    v = np.asarray(voxels, dtype=bool)
+    found = [(0.0, False)]
+    flips = [False] + ([True] if mirror_plane is not None else [])
+    for mirrored in flips:
+        F = MIRROR_FLIPS[mirror_plane] if mirrored else np.eye(3)
+        for k in range(int(round(360.0 / step_deg))):
+            angle = k * step_deg
+            if angle == 0.0 and not mirrored:
+                continue
+            w = transform_voxels(v, rotation_about_up(angle) @ F)
+            union = np.logical_or(v, w).sum()
+            if union and np.logical_and(v, w).sum() / union >= min_iou:
+                found.append((angle, mirrored))
+    return found
+
+
+def equivalent_rotations(R_gt, symmetries, mirror_plane=None) -> np.ndarray:
+    """(S, 3, 3) the true rotations that an object's ``symmetries``
+    (:func:`symmetry_set`) make as good as ``R_gt`` (3, 3): R_gt Q for a
+    rotation Q about the up axis that maps the object onto itself (the
+    same image), and F R_gt M Q for a mirror M composed with one, F the
+    image's left-right flip (the mirror image of the same image: its
+    camera is R_gt's reflected in the plane, e.g. az -> -az for x = 0)."""
+    R_gt = np.asarray(R_gt, dtype=np.float64)
+    out = []
+    for angle, mirrored in symmetries:
+        Q = rotation_about_up(angle)
+        out.append(_IMAGE_FLIP @ R_gt @ MIRROR_FLIPS[mirror_plane] @ Q if mirrored
+                   else R_gt @ Q)
+    return np.stack(out)
+
+
+def symmetric_rotation_error_deg(R_pred, R_gt, symmetries, mirror_plane=None) -> float:
+    """The symmetry-aware pose error: the smallest geodesic error of
+    ``R_pred`` (3, 3) over the rotations :func:`equivalent_rotations` makes
+    equivalent to ``R_gt``; the plain error for an object without symmetries."""
+    return float(np.min(rotation_error_deg(np.asarray(R_pred, np.float64)[None],
+                                           equivalent_rotations(R_gt, symmetries, mirror_plane))))

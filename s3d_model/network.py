@@ -68,10 +68,10 @@ class Encoder(nn.Module):
 
 
 class PoseHead(nn.Module):
-    """code -> M pose hypotheses (cos az, sin az, elevation logit) and, for
-    M > 1, M selector logits.  Hypothesis m's azimuth bias starts at
-    360 m / M degrees and its weights small, so the hypotheses start spread
-    around the circle."""
+    """code -> M pose hypotheses (cos az, sin az, elevation logit), for
+    M > 1 M selector logits, and with ``pose_student`` one student pose.
+    Hypothesis m's azimuth bias starts at 360 m / M degrees and its weights
+    small, so the hypotheses start spread around the circle."""
 
     def __init__(self, cfg: ModelConfig, code_size: int):
         super().__init__()
@@ -80,6 +80,7 @@ class PoseHead(nn.Module):
         self.hidden = nn.Sequential(nn.Linear(code_size, hidden), nn.LeakyReLU(_SLOPE))
         self.out = nn.Linear(hidden, self.m * 3)
         self.select = nn.Linear(hidden, self.m) if self.m > 1 else None
+        self.student = nn.Linear(hidden, 3) if cfg.pose_student else None
         with torch.no_grad():
             self.out.weight.mul_(0.1)
             ang = torch.arange(self.m, dtype=torch.float32) * (2 * math.pi / self.m)
@@ -90,43 +91,71 @@ class PoseHead(nn.Module):
                 self.select.bias.zero_()
 
     def forward(self, code):
+        """(raw (B, M, 3), selector logits (B, M) or None, student raw (B, 3) or None)."""
         h = self.hidden(code)
         raw = self.out(h).reshape(-1, self.m, 3)
         logits = self.select(h) if self.select is not None else None
-        return raw, logits
+        student = self.student(h) if self.student is not None else None
+        return raw, logits, student
 
 
 class ShapeDecoder(nn.Module):
-    """code -> raw residual (B, N, N, N)."""
+    """code -> raw residual (B, N, N, N): FC, then up-convolutions from 4^3,
+    the last to 1 channel; with ``residual_upsample`` u > 1 the last log2(u)
+    up-convolutions are left out and the (N / u)^3 output is trilinearly
+    upsampled to N^3."""
 
     def __init__(self, cfg: ModelConfig, code_size: int):
         super().__init__()
+        self.n = decoder_resolution(cfg)
         fc = scaled(cfg.decoder_fc, cfg.width)
-        self.c0 = fc // 64
-        self.fc = nn.Sequential(nn.Linear(code_size, self.c0 * 64), nn.LeakyReLU(_SLOPE))
+        n_up = len(cfg.decoder_channels) + 1 - int(math.log2(cfg.residual_upsample))
+        self.c0 = fc // 64 if n_up else 1
+        self.fc = (nn.Sequential(nn.Linear(code_size, self.c0 * 64), nn.LeakyReLU(_SLOPE))
+                   if n_up else nn.Linear(code_size, 64))
         layers, c_in = [], self.c0
-        for c in cfg.decoder_channels:
+        for c in cfg.decoder_channels[:max(0, n_up - 1)]:
             c_out = scaled(c, cfg.width)
             layers += [nn.ConvTranspose3d(c_in, c_out, 4, stride=2, padding=1), nn.LeakyReLU(_SLOPE)]
             c_in = c_out
-        last = nn.ConvTranspose3d(c_in, 1, 4, stride=2, padding=1)
-        nn.init.zeros_(last.weight)
-        nn.init.zeros_(last.bias)
-        layers.append(last)
+        if n_up:
+            layers.append(nn.ConvTranspose3d(c_in, 1, 4, stride=2, padding=1))
         self.up = nn.Sequential(*layers)
+        self.last = layers[-1] if n_up else self.fc
+        if cfg.decoder_init == "zero":
+            nn.init.zeros_(self.last.weight)
+            nn.init.zeros_(self.last.bias)
 
     def is_zero(self):
         """True while the last layer is all zero (a fresh decoder): the
         output is then exactly 0 whatever the input."""
-        last = self.up[-1]
-        return not bool(last.weight.any()) and not bool(last.bias.any())
+        return not bool(self.last.weight.any()) and not bool(self.last.bias.any())
 
     def forward(self, code):
+        n = self.n
         if not torch.is_grad_enabled() and self.is_zero():
-            n = 4 * 2 ** (len(self.up) // 2 + 1)
             return code.new_zeros(code.shape[0], n, n, n)
-        x = self.fc(code).reshape(-1, self.c0, 4, 4, 4)
-        return self.up(x)[:, 0]
+        x = self.up(self.fc(code).reshape(-1, self.c0, 4, 4, 4))
+        if x.shape[-1] != n:
+            x = F.interpolate(x, size=(n, n, n), mode="trilinear", align_corners=False)
+        return x[:, 0]
+
+
+class BasisHead(nn.Module):
+    """code -> coefficients c (B, K) of the shape basis, starting at 0."""
+
+    def __init__(self, code_size: int, k: int):
+        super().__init__()
+        self.fc = nn.Linear(code_size, k)
+        nn.init.zeros_(self.fc.weight)
+        nn.init.zeros_(self.fc.bias)
+
+    def forward(self, code):
+        return self.fc(code)
+
+
+MIRROR_AXES = {"x": 0, "z": 2}
+"""Voxel axis ([x, y, z]) that a category's mirror plane (x = 0, z = 0) flips."""
 
 
 def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples):
@@ -152,16 +181,17 @@ def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples):
         return ((sil.reshape(B, m, size, size) - mask_s) ** 2).mean((-1, -2))
 
 
-CHOICES = ("selector", "silhouette", "silhouette_meanshape")
-"""The test-time choices of one of the M pose hypotheses: the selector's
-logits (from the image alone); the hypothesis whose re-projection of the
-predicted V, or of the mean shape, best matches the input's mask."""
+CHOICES = ("selector", "silhouette", "silhouette_meanshape", "student")
+"""The test-time choices of the pose: one of the M hypotheses by the
+selector's logits (from the image alone), or the one whose re-projection of
+the predicted V, or of the mean shape, best matches the input's mask; or
+the student head's pose (where the network has one)."""
 
 
 def test_time_choice(cfg: ModelConfig) -> str:
     """The choice (:data:`CHOICES`) of ``[model] pose_select`` / ``pose_select_shape``."""
-    if cfg.pose_select == "selector":
-        return "selector"
+    if cfg.pose_select in ("selector", "student"):
+        return cfg.pose_select
     return "silhouette_meanshape" if cfg.pose_select_shape == "meanshape" else "silhouette"
 
 
@@ -180,21 +210,30 @@ class Inference:
     """{choice (:data:`CHOICES`): (B,) long index of its hypothesis}: the
     selector's always, the re-projection choices where a mask was given."""
     chosen: str
-    """The test-time choice: the run's, where a mask was given, else the selector."""
+    """The test-time choice: the run's, where a mask was given (or it needs
+    none), else the selector."""
+    student: dict | None = None
+    """The student head's pose (cos, sin, azimuth, elevation (B,), R (B, 3, 3)), or None."""
 
     def pose(self, choice: str | None = None) -> dict:
-        """The hypothesis of ``choice`` (default: the chosen one) per image:
+        """The pose of ``choice`` (default: the chosen one) per image:
         cos, sin, azimuth, elevation (B,), R (B, 3, 3)."""
-        return S3DNet.select(self.hypotheses, self.choices[choice or self.chosen])
+        choice = choice or self.chosen
+        if choice == "student":
+            return self.student
+        return S3DNet.select(self.hypotheses, self.choices[choice])
 
 
 class S3DNet(nn.Module):
     """The whole model.  ``meanshape`` (N, N, N) in [0, 1]; ``elevation_range``
     (lo, hi) degrees maps the elevation logit; ``image_size`` is the input
-    side.  The mean shape and the range are buffers, not saved with the
-    weights: the run record (:mod:`s3d_model.run`) holds them."""
+    side; ``basis`` (K, N, N, N) the shape basis of ``[model] basis_size``;
+    ``mirror_plane`` (``"x"``, ``"z"``) the category's plane for ``[model]
+    mirror``.  The mean shape, basis and range are buffers, not saved with
+    the weights: the run record (:mod:`s3d_model.run`) holds them."""
 
-    def __init__(self, cfg: ModelConfig, meanshape, elevation_range, image_size):
+    def __init__(self, cfg: ModelConfig, meanshape, elevation_range, image_size, basis=None,
+                 mirror_plane=None):
         super().__init__()
         meanshape = torch.as_tensor(meanshape, dtype=torch.float32)
         n = decoder_resolution(cfg)
@@ -202,21 +241,39 @@ class S3DNet(nn.Module):
             raise ValueError(f"the mean shape is {tuple(meanshape.shape)} but the decoder of this "
                              f"config makes {n}^3 grids (decoder_channels has "
                              f"{len(cfg.decoder_channels)} entries: 4 * 2^(entries + 1) = {n})")
+        k = cfg.basis_size
+        basis = torch.zeros(0, n, n, n) if basis is None else torch.as_tensor(basis).float()
+        if tuple(basis.shape) != (k, n, n, n):
+            raise ValueError(f"[model] basis_size = {k} needs a ({k}, {n}, {n}, {n}) shape "
+                             f"basis, got {tuple(basis.shape)}")
+        if cfg.mirror and mirror_plane not in MIRROR_AXES:
+            raise ValueError(f"[model] mirror = true needs the category's mirror plane "
+                             f"(x or z), got {mirror_plane!r}")
         self.cfg = cfg
         self.image_size = int(image_size)
+        self.mirror_axis = MIRROR_AXES[mirror_plane] + 1 if cfg.mirror else None
         self.register_buffer("meanshape", meanshape.clone(), persistent=False)
+        self.register_buffer("basis", basis.reshape(k, n ** 3).clone(), persistent=False)
         self.register_buffer("elevation_range", torch.tensor([float(elevation_range[0]),
                                                               float(elevation_range[1])]),
                              persistent=False)
+        m = cfg.pose_hypotheses
+        # Each hypothesis's recent share of wins in training ([train] balance_weight);
+        # saved with the weights so that a resumed run picks as an uninterrupted one.
+        self.register_buffer("usage", torch.full((m,), 1.0 / m))
         self.encoder = Encoder(cfg, image_size)
         self.pose_head = PoseHead(cfg, self.encoder.code_size)
-        self.decoder = ShapeDecoder(cfg, self.encoder.code_size)
+        self.decoder = ShapeDecoder(cfg, self.encoder.code_size) if cfg.free_residual else None
+        self.basis_head = BasisHead(self.encoder.code_size, k) if k else None
 
     def param_groups(self):
-        """{part name: its parameters}, for per-part learning rates and the frozen stage."""
+        """{part name: its parameters}, for per-part learning rates and the
+        frozen stage: the shape's parts (decoder, basis head) are ``decoder``."""
+        shape = [p for part in (self.decoder, self.basis_head) if part is not None
+                 for p in part.parameters()]
         return {"encoder": list(self.encoder.parameters()),
                 "pose": list(self.pose_head.parameters()),
-                "decoder": list(self.decoder.parameters())}
+                "decoder": shape}
 
     def encode(self, rgb):
         """rgb (B, H, W, 3) uint8 or (B, 3, H, W) float in [0, 1] -> code."""
@@ -224,11 +281,8 @@ class S3DNet(nn.Module):
             rgb = rgb.permute(0, 3, 1, 2).float() / 255.0
         return self.encoder(rgb)
 
-    def pose(self, code):
-        """Hypotheses of the viewpoint: dict with ``cos``, ``sin`` (B, M)
-        (normalised), ``azimuth`` (B, M) degrees in [0, 360), ``elevation``
-        (B, M) degrees, ``R`` (B, M, 3, 3) and ``logits`` (B, M) or None."""
-        raw, logits = self.pose_head(code)
+    def _angles(self, raw):
+        """(cos, sin, azimuth, elevation, R) of raw (..., 3) pose outputs."""
         c, s = raw[..., 0], raw[..., 1]
         norm = torch.sqrt(c * c + s * s).clamp_min(1e-8)
         c, s = c / norm, s / norm
@@ -236,23 +290,54 @@ class S3DNet(nn.Module):
         el = lo + (hi - lo) * torch.sigmoid(raw[..., 2])
         az = torch.remainder(torch.rad2deg(torch.atan2(s, c)), 360.0)
         return {"cos": c, "sin": s, "azimuth": az, "elevation": el,
-                "R": rotation_from_cos_sin(c, s, el), "logits": logits}
+                "R": rotation_from_cos_sin(c, s, el)}
 
-    def residual(self, code):
-        """The residual dV (B, N, N, N) (bounded when residual_bound > 0)."""
-        raw = self.decoder(code)
-        b = self.cfg.residual_bound
-        return b * torch.tanh(raw / b) if b > 0 else raw
+    def pose(self, code):
+        """Hypotheses of the viewpoint: dict with ``cos``, ``sin`` (B, M)
+        (normalised), ``azimuth`` (B, M) degrees in [0, 360), ``elevation``
+        (B, M) degrees, ``R`` (B, M, 3, 3), ``logits`` (B, M) or None, and
+        ``student``: the student head's pose (the same keys, (B,)) or None."""
+        raw, logits, student = self.pose_head(code)
+        return {**self._angles(raw), "logits": logits,
+                "student": self._angles(student) if student is not None else None}
+
+    def coefficients(self, code):
+        """Basis coefficients c (B, K) (``[model] basis_size`` > 0)."""
+        return self.basis_head(code)
+
+    def residual(self, code, coefficients=None):
+        """The residual dV (B, N, N, N): the decoder's (bounded when
+        residual_bound > 0) plus sum_k c_k B_k of the basis coefficients
+        (given, or computed from ``code``)."""
+        n = self.meanshape.shape[0]
+        dv = None
+        if self.decoder is not None:
+            raw = self.decoder(code)
+            b = self.cfg.residual_bound
+            dv = b * torch.tanh(raw / b) if b > 0 else raw
+        if self.basis_head is not None:
+            c = self.coefficients(code) if coefficients is None else coefficients
+            part = (c @ self.basis).reshape(-1, n, n, n)
+            dv = part if dv is None else dv + part
+        return dv
 
     def compose(self, residual):
-        """V (B, N, N, N) in [0, 1] from the residual and the mean shape (or,
-        with ``shape_prior = "none"``, from the residual alone)."""
+        """V (B, N, N, N) from the residual and the mean shape (or, with
+        ``shape_prior = "none"``, from the residual alone), made symmetric
+        about the mirror plane with ``[model] mirror``; in [0, 1] but for
+        ``residual = "add"``."""
         if self.cfg.shape_prior == "none":
-            return torch.sigmoid(residual)
-        if self.cfg.residual == "logit":
+            V = torch.sigmoid(residual)
+        elif self.cfg.residual == "logit":
             m = self.meanshape.clamp(_EPS, 1 - _EPS)
-            return torch.sigmoid(torch.log(m / (1 - m)) + residual)
-        return (self.meanshape + residual).clamp(0.0, 1.0)
+            V = torch.sigmoid(torch.log(m / (1 - m)) + residual)
+        elif self.cfg.residual == "add":
+            V = self.meanshape + residual
+        else:
+            V = (self.meanshape + residual).clamp(0.0, 1.0)
+        if self.mirror_axis is not None:
+            V = 0.5 * (V + V.flip(self.mirror_axis))
+        return V
 
     @staticmethod
     def selector_index(pose):
@@ -270,7 +355,8 @@ class S3DNet(nn.Module):
         if index is None:
             index = S3DNet.selector_index(pose)
         ar = torch.arange(index.shape[0], device=index.device)
-        return {k: v[ar, index] for k, v in pose.items() if k != "logits" and v is not None}
+        return {k: v[ar, index] for k, v in pose.items()
+                if k not in ("logits", "student") and v is not None}
 
     def _by_silhouette(self, pose, shape, mask, K, distance, size, depth_samples):
         B, m = pose["azimuth"].shape
@@ -296,19 +382,19 @@ class S3DNet(nn.Module):
         pose = self.pose(code)
         B = pose["azimuth"].shape[0]
         made = {"selector": self.selector_index(pose)}
-        chosen = "selector"
+        chosen = "student" if self.cfg.pose_select == "student" else "selector"
         if mask is not None and K is not None and distance is not None:
             if size is None or depth_samples is None:
                 raise ValueError("infer: a mask needs the re-projection's size and depth_samples")
             size = min(int(size), mask.shape[-1])
             chosen = test_time_choice(self.cfg)
             for name in dict.fromkeys((chosen, *choices)):
-                if name != "selector":
+                if name not in ("selector", "student"):
                     shape = (V if name == "silhouette"
                              else self.meanshape.expand(B, -1, -1, -1))
                     made[name] = self._by_silhouette(pose, shape, mask, K, distance, size,
                                                      depth_samples)
-        return Inference(V, dv, pose, made, chosen)
+        return Inference(V, dv, pose, made, chosen, pose.get("student"))
 
     def forward(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None):
         """:meth:`infer` as a dict: ``voxels`` (B, N, N, N), ``residual`` and
@@ -317,11 +403,13 @@ class S3DNet(nn.Module):
         return {**out.pose(), "voxels": out.voxels, "residual": out.residual}
 
 
-def build_model(cfg: ModelConfig, meanshape, elevation_range, image_size) -> S3DNet:
+def build_model(cfg: ModelConfig, meanshape, elevation_range, image_size, basis=None,
+                mirror_plane=None) -> S3DNet:
     """The network of ``cfg`` (a :class:`ModelConfig`, or a TrainConfig whose
-    ``model`` is used) around ``meanshape`` (N, N, N)."""
+    ``model`` is used) around ``meanshape`` (N, N, N) (and ``basis``,
+    ``mirror_plane``: :class:`S3DNet`)."""
     cfg = getattr(cfg, "model", cfg)
-    return S3DNet(cfg, meanshape, elevation_range, image_size)
+    return S3DNet(cfg, meanshape, elevation_range, image_size, basis, mirror_plane)
 
 
 def count_parameters(model: nn.Module) -> int:

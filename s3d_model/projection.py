@@ -153,7 +153,11 @@ def _sample_grid(voxels, grid):
     return occ.reshape(B, *lead)
 
 
-def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=None):
+RAYS = ("max", "drc")
+"""How a ray's samples make its silhouette value (:func:`project_silhouette`)."""
+
+
+def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=None, ray="max"):
     """Differentiable silhouettes of voxel grids.
 
     voxels: (B, N, N, N) float occupancy in [0, 1], indexed [i, j, k] <->
@@ -165,16 +169,22 @@ def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=
       cube [-0.5, 0.5]^3 to its exit (a ray crossing the full diagonal gets a
       spacing of sqrt(3)/depth_samples; 2 N keeps it under a cell).
     chunk_pixels: process this many pixels at a time (bounds memory); None = all.
-    Returns (B, H, W) in [0, 1]: the maximum occupancy along each pixel's ray
-    (0 for rays that miss the cube).  Differentiable w.r.t. voxels, K, R, t.
+    ray: ``max``, the paper's maximum occupancy along each pixel's ray (only
+      the largest sample gets a gradient), or ``drc``, the probability that
+      the ray stops in the cube, 1 - prod_s (1 - v_s) (Tulsiani et al.'s
+      differentiable ray consistency: every sample gets one).
+    Returns (B, H, W) in [0, 1] (0 for rays that miss the cube).
+    Differentiable w.r.t. voxels, K, R, t.
     """
     if voxels.dim() != 4 or voxels.shape[1] != voxels.shape[2] or voxels.shape[2] != voxels.shape[3]:
         raise ValueError(f"project_silhouette: voxels must be (B, N, N, N), got {tuple(voxels.shape)}")
+    if ray not in RAYS:
+        raise ValueError(f"project_silhouette: ray {ray!r} is not one of {', '.join(RAYS)}")
     with torch.autocast(device_type=voxels.device.type, enabled=False):
-        return _project(voxels, K, R, t, int(image_size), int(depth_samples), chunk_pixels)
+        return _project(voxels, K, R, t, int(image_size), int(depth_samples), chunk_pixels, ray)
 
 
-def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels):
+def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels, ray):
     if voxels.dtype not in (torch.float32, torch.float64):
         voxels = voxels.float()
     B = voxels.shape[0]
@@ -192,5 +202,9 @@ def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels):
         # Points straight in grid_sample's order and scale: 2 * (z, y, x).
         o_g, d_g = 2.0 * origin.flip(-1), 2.0 * d.flip(-1)
         grid = o_g[:, None, None, :] + s[..., None] * d_g[:, :, None, :]  # (B, p, S, 3)
-        out.append(_sample_grid(voxels, grid).amax(-1))
+        occ = _sample_grid(voxels, grid)
+        if ray == "drc":
+            out.append(1.0 - torch.exp(torch.log1p(-occ.clamp(0.0, 1.0 - 1e-6)).sum(-1)))
+        else:
+            out.append(occ.amax(-1))
     return torch.cat(out, 1).reshape(B, image_size, image_size)

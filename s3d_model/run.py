@@ -42,8 +42,9 @@ CONFIG = "config.toml"
 METRICS = "metrics.jsonl"
 SUMMARY = "summary.json"
 THRESHOLD = "threshold.json"
-CHECKPOINT_FORMAT = "s3d-train-checkpoint/2"
-"""/2: the checkpoint carries the run record (``run``); /1 had loose ``meta``."""
+CHECKPOINT_FORMAT = "s3d-train-checkpoint/3"
+"""/3: the run record also holds the shape basis and the mirror plane;
+/2: the checkpoint carries the run record (``run``); /1 had loose ``meta``."""
 
 
 class RunError(ValueError):
@@ -95,6 +96,13 @@ class RunRecord:
     config: TrainConfig
     meanshape: np.ndarray
     """(N, N, N) float32 in [0, 1], indexed [x, y, z]: the V^ of the network."""
+    basis: np.ndarray
+    """(K, N, N, N) float32: the shape basis of ``[model] basis_size`` = K
+    (:func:`s3d_data.meanshape.shape_basis` of the training dataset's train
+    split; K = 0 without one)."""
+    mirror_plane: str | None
+    """``"x"``, ``"z"`` or None: the category's mirror plane (the training
+    dataset's manifest), which ``[model] mirror`` imposes on V."""
     category: str
     dataset: str
     """The training dataset's folder, as it was when the run started."""
@@ -107,8 +115,8 @@ class RunRecord:
     threshold: float | None = None
     """The voxel threshold s3d-eval chose on val (RUN_DIR/threshold.json), or None."""
 
-    KEYS = ("camera", "config", "meanshape", "category", "dataset", "manifest_sha256", "init",
-            "versions")
+    KEYS = ("camera", "config", "meanshape", "basis", "mirror_plane", "category", "dataset",
+            "manifest_sha256", "init", "versions")
 
     @property
     def silhouette_size(self) -> int:
@@ -124,7 +132,8 @@ class RunRecord:
         """What the checkpoint stores (the threshold lives beside it)."""
         return {"camera": self.camera.to_dict(), "config": self.config.to_dict(),
                 "meanshape": torch.from_numpy(np.ascontiguousarray(self.meanshape)),
-                "category": self.category, "dataset": self.dataset,
+                "basis": torch.from_numpy(np.ascontiguousarray(self.basis)),
+                "mirror_plane": self.mirror_plane, "category": self.category, "dataset": self.dataset,
                 "manifest_sha256": self.manifest_sha256, "init": self.init,
                 "versions": dict(self.versions)}
 
@@ -145,7 +154,16 @@ class RunRecord:
         ms = np.asarray(torch.as_tensor(data["meanshape"]).cpu(), dtype=np.float32)
         if ms.ndim != 3 or len(set(ms.shape)) != 1:
             raise RunError(f"{origin}: the run record's meanshape is {ms.shape}, not (N, N, N)")
-        return cls(camera, config, ms, str(data["category"]), str(data["dataset"]),
+        basis = np.asarray(torch.as_tensor(data["basis"]).cpu(), dtype=np.float32)
+        want = (config.model.basis_size,) + ms.shape
+        if basis.shape != want:
+            raise RunError(f"{origin}: the run record's basis is {basis.shape}, not {want} "
+                           "([model] basis_size)")
+        plane = data["mirror_plane"]
+        if plane not in (None, "x", "z") or (config.model.mirror and plane is None):
+            raise RunError(f"{origin}: the run record's mirror_plane {plane!r} is not x, z or "
+                           "None (and [model] mirror needs one)")
+        return cls(camera, config, ms, basis, plane, str(data["category"]), str(data["dataset"]),
                    str(data["manifest_sha256"]), data["init"], dict(data["versions"]))
 
 
@@ -198,7 +216,8 @@ def run_dir_of(path) -> Path:
 def model_from_record(record: RunRecord, weights: dict, device="cpu") -> S3DNet:
     """The network of a run record with ``weights`` (a state dict), in eval mode."""
     c = record.camera
-    model = build_model(record.config.model, record.meanshape, c.elevation_range, c.image_size)
+    model = build_model(record.config.model, record.meanshape, c.elevation_range, c.image_size,
+                        record.basis, record.mirror_plane)
     model.load_state_dict(weights)
     return model.to(device).eval()
 

@@ -61,6 +61,7 @@ from tqdm import tqdm
 
 from s3d_data.files import DeviceError, atomic_file, atomic_write_text, package_versions
 from s3d_data.files import resolve_device
+from s3d_data.meanshape import shape_basis
 
 from . import metrics as M
 from .config import TrainConfig, load_config
@@ -163,6 +164,10 @@ class RunData:
     meanshape: np.ndarray
     """(N, N, N) float32: the dataset's, or the checkpoint's that the run continues."""
     camera: RunCamera
+    basis: np.ndarray
+    """(K, N, N, N) float32 shape basis (``[model] basis_size``; K = 0 without)."""
+    mirror_plane: str | None
+    """The category's mirror plane (``[model] mirror``)."""
 
 
 def _camera_and_shape(info: DatasetInfo, source):
@@ -230,7 +235,39 @@ def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:
     if cfg.supervision == "voxels" and not (train_set.has_voxels and train_set.has_pose):
         raise TrainError(f"{info.path}: supervision = \"voxels\" needs a dataset with voxels "
                          "and cameras; this one has masks only")
-    return RunData(info, train_set, val_set, meanshape, camera)
+    if cfg.data.pose == "true" and not train_set.has_pose:
+        raise TrainError(f'{info.path}: [data] pose = "true" needs a dataset with cameras; '
+                         "this one has masks only")
+    basis, plane = _basis_and_plane(info, cfg, train_set, meanshape, source)
+    return RunData(info, train_set, val_set, meanshape, camera, basis, plane)
+
+
+def _basis_and_plane(info: DatasetInfo, cfg: TrainConfig, train_set: ViewSet, meanshape, source):
+    """(shape basis, mirror plane) of a run: the checkpoint's it continues or
+    starts from, else the basis of the train split's voxels and the plane of
+    the dataset's manifest."""
+    if source is not None:
+        return source["run"].basis, source["run"].mirror_plane
+    k = cfg.model.basis_size
+    n = meanshape.shape[0]
+    basis = np.zeros((0, n, n, n), np.float32)
+    if k:
+        if not train_set.has_voxels:
+            raise TrainError(f"{info.path}: [model] basis_size = {k} needs the train split's "
+                             "voxels; this dataset has masks only (start from a run with --init)")
+        if k > len(train_set.model_ids):
+            raise TrainError(f"{info.path}: [model] basis_size = {k} but the train split has "
+                             f"only {len(train_set.model_ids)} models")
+        basis = shape_basis(train_set.voxels.numpy(), meanshape, k)
+    plane = info.mirror_plane
+    if cfg.model.mirror and plane is None:
+        why = ("records no mirror plane (render it again, or run `s3d-data meanshape` on it)"
+               if info.symmetry is None else
+               f"has none: its mean shape's mirror IoU is {info.symmetry['mirror_iou']}, under "
+               f"{info.symmetry['min_iou']}")
+        raise TrainError(f"{info.path}: [model] mirror = true needs the category's mirror "
+                         f"plane; the dataset {why}")
+    return basis, plane
 
 
 # --------------------------------------------------------------------------- optimiser
@@ -327,7 +364,8 @@ class Training:
         self.distance = record.camera.distance
         self.rank, self.world = rank, world
         self.model = build_model(cfg.model, record.meanshape, record.camera.elevation_range,
-                                 record.camera.image_size).to(device)
+                                 record.camera.image_size, record.basis,
+                                 record.mirror_plane).to(device)
         if init_ckpt is not None:
             self.model.load_state_dict(init_ckpt["model"])
         self.opt, self.sched = make_optimiser(self.model, cfg)
@@ -546,6 +584,7 @@ def train(data_dir, out_dir, config=None, *, steps=None, resume=False, device="c
     t_load = time.time()
     data = load_data(data_dir, cfg, ckpt, init_ckpt)
     record = RunRecord(camera=data.camera, config=cfg, meanshape=data.meanshape,
+                       basis=data.basis, mirror_plane=data.mirror_plane,
                        category=data.info.category, dataset=str(data.info.path.resolve()),
                        manifest_sha256=data.info.manifest_sha256,
                        init=str(init) if init is not None else None,

@@ -37,7 +37,6 @@ def _batch_metrics(model: S3DNet, b, distance, size, samples, ths, baseline, acc
     """Add one batch's per-view values to the lists of ``acc``."""
     out = model.infer(b["rgb"], b["mask"], b["K"], distance, size, samples, choices=CHOICES)
     pose, V, sel = out.hypotheses, out.voxels, out.pose()
-    by_selector, by_silhouette, by_meanshape = (out.pose(c) for c in CHOICES)
     n, m = pose["azimuth"].shape
     ms = model.meanshape.float().expand(n, -1, -1, -1)
     sil = project_silhouette(V, b["K"], sel["R"], camera_translation(n, distance, V.device),
@@ -46,9 +45,10 @@ def _batch_metrics(model: S3DNet, b, distance, size, samples, ths, baseline, acc
     acc["az"].append(sel["azimuth"])
     if "R" in b:
         acc["az_true"].append(b["azimuth"])
-        for key, chosen in (("pose_err", sel), ("sel_err", by_selector),
-                            ("silh_err", by_silhouette), ("ms_err", by_meanshape)):
-            acc[key].append(M.rotation_error_deg(chosen["R"], b["R"]))
+        acc["pose_err"].append(M.rotation_error_deg(sel["R"], b["R"]))
+        for choice, key in _CHOICE_KEYS.items():
+            if choice != "student" or out.student is not None:
+                acc[key].append(M.rotation_error_deg(out.pose(choice)["R"], b["R"]))
         all_err = M.rotation_error_deg(pose["R"].reshape(-1, 3, 3),
                                        b["R"].repeat_interleave(m, 0)).reshape(n, m)
         acc["oracle"].append(all_err.min(1).values)
@@ -63,14 +63,18 @@ def _batch_metrics(model: S3DNet, b, distance, size, samples, ths, baseline, acc
             acc["gt"].append(torch.stack([M.voxel_iou(ms, b["voxels"], th) for th in ths], 1))
 
 
+_CHOICE_KEYS = {"selector": "sel_err", "silhouette": "silh_err",
+                "silhouette_meanshape": "ms_err", "student": "student_err"}
+"""The accumulator of each test-time choice's errors (:data:`CHOICES`)."""
+
+
 def _pose_metrics(cat) -> dict:
     s = M.pose_summary(cat["pose_err"])
     out = dict(pose_err_deg=s["median_deg"], pose_acc_pi6=s["acc_pi6"])
-    for key, name in (("sel_err", "selector"), ("silh_err", "silhouette"),
-                      ("ms_err", "silhouette_meanshape")):
+    made = [(name, key) for name, key in _CHOICE_KEYS.items() if key in cat]
+    for name, key in made:
         out[f"pose_{name}_err_deg"] = M.median(cat[key])
-    for key, name in (("sel_err", "selector"), ("silh_err", "silhouette"),
-                      ("ms_err", "silhouette_meanshape")):
+    for name, key in made:
         out[f"pose_{name}_acc_pi6"] = M.pose_summary(cat[key])["acc_pi6"]
     out["pose_oracle_deg"] = M.median(cat["oracle"])
     fails = M.pose_failures(cat["pose_err"], cat["az"], cat["az_true"])
@@ -114,8 +118,8 @@ def validate(model: S3DNet, views: ViewSet, cfg: TrainConfig, distance: float,
     was_training = model.training
     model.eval()
     size, samples = cfg.data.silhouette_size, cfg.data.depth_samples
-    acc = {k: [] for k in ("sil_iou", "az", "az_true", "pose_err", "sel_err", "silh_err",
-                           "ms_err", "oracle", "sil_gt", "ms_sil", "V", "gt")}
+    acc = {k: [] for k in ("sil_iou", "az", "az_true", "pose_err", *_CHOICE_KEYS.values(),
+                           "oracle", "sil_gt", "ms_sil", "V", "gt")}
     ths = tuple(sorted(set(M.VALIDATION_THRESHOLDS) | {float(threshold)}))
     for idx in batches(len(views), VAL_BATCH):
         _batch_metrics(model, views.batch(idx, device, size), distance, size, samples, ths,

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from s3d_data import shards
@@ -116,3 +117,32 @@ def test_model_over_the_time_limit_is_rejected_and_the_run_goes_on(tmp_path):
     assert list(m["models"]) == ["small"]
     assert m["rejected"] == [{"model_id": "big", "file": "big.ply",
                               "reason": "took longer than the time limit of 4 s"}]
+
+
+def test_mirror_symmetry_finds_the_plane_of_a_mean_shape():
+    from s3d_data.meanshape import mirror_symmetry
+    n = 32
+    c = (np.arange(n) + 0.5) / n - 0.5
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    mug = ((x ** 2 + z ** 2 < 0.05) | ((x > 0.2) & (x < 0.45) & (abs(z) < 0.05))).astype(np.float32)
+    s = mirror_symmetry(mug)
+    assert s["plane"] == "z" and s["mirror_iou"]["z"] == 1.0 and s["mirror_iou"]["x"] < 0.9
+    lopsided = ((x > 0.1) & (z > 0.1)).astype(np.float32)
+    assert mirror_symmetry(lopsided)["plane"] is None
+
+
+def test_shape_basis_modes_have_unit_variance_coefficients():
+    from s3d_data.meanshape import mean_shape, shape_basis
+    rng = np.random.default_rng(0)
+    grids = rng.random((20, 8, 8, 8)) < 0.3
+    mean = mean_shape(grids)
+    B = shape_basis(grids, mean, 5)
+    assert B.shape == (5, 8, 8, 8) and B.dtype == np.float32
+    flat = B.reshape(5, -1).astype(np.float64)
+    gram = flat @ flat.T
+    assert np.allclose(gram - np.diag(np.diag(gram)), 0, atol=1e-5)      # orthogonal modes
+    X = grids.reshape(20, -1) - mean.reshape(1, -1)
+    coeff = X @ flat.T / np.diag(gram)
+    np.testing.assert_allclose((coeff ** 2).mean(0), 1.0, rtol=1e-4)   # unit variance
+    assert np.array_equal(B, shape_basis(grids, mean, 5))                # same bytes
+    assert shape_basis(grids, mean, 50).shape[0] == 20                   # at most M modes

@@ -133,8 +133,10 @@ def test_several_runs_give_one_table(smoke_run, mug_dataset, tmp_path):
     assert [r["label"] for r in rep["runs"]] == ["eval-smoke-run", "eval-smoke-run-2"]
     assert len(rep["table"]) == 2 and "iou" in rep["mean"]
     md = (out / "report.md").read_text()
-    assert md.count("| eval-smoke-run") == 6                  # two rows in Tables 1, 1b, 2
-    assert md.count("### Table 1:") == 1 and md.count("### Table 2") == 1
+    assert md.count("| eval-smoke-run") == 10            # two rows in Tables 1, 1b, 1c, 2, 2b
+    assert md.count("### Table 1:") == 1 and md.count("### Table 2:") == 1
+    assert md.count("### Table 1c:") == 1 and md.count("### Table 2b:") == 1
+    assert "Single-view visual hull" in md and "True shapes" in md
     for label in ("eval-smoke-run", "eval-smoke-run-2"):
         assert (out / label / "report.json").is_file() and (out / label / "predictions.npz").is_file()
     # again into the same REPORT_DIR: the new files replace the old ones, nothing else is left
@@ -186,7 +188,10 @@ def _fake_report(label, category, sha, iou, ms_iou, med, acc, const_med=100.0):
             "meanshape_iou": ms_iou, "meanshape_iou_threshold": 0.3,
             "hausdorff": 0.05, "meanshape_hausdorff": 0.06, "hausdorff_mm": None,
             "pose_median_deg": med, "pose_acc_pi6": acc, "constant_pose_median_deg": const_med,
-            "constant_pose_acc_pi6": 0.1}
+            "constant_pose_acc_pi6": 0.1, "visual_hull_iou": ms_iou + 0.01,
+            "spread_iou": 0.9, "spread_iou_true": 0.3, "pose_sym_median_deg": med - 1.0,
+            "pose_sym_acc_pi6": acc, "pose_symmetric_views_frac": 0.25, "mirror_plane": "x",
+            "pose_sym_definition": "rotations about up, IoU >= 0.95"}
 
 
 def test_combined_table_has_a_column_per_category_and_a_mean():
@@ -198,6 +203,7 @@ def test_combined_table_has_a_column_per_category_and_a_mean():
     assert "| Mean shape | 0.400 | 0.200 | 0.300 |" in md
     assert "| mugs (silhouettes, cpu, step 10) | 0.500 | — | 0.500 |" in md
     assert "| chairs (silhouettes, cpu, step 10) | — | 0.300 | 0.300 |" in md
+    assert "| True shapes | 0.300 | 0.300 | 0.300 |" in md
     assert ("| Method | mug Med-Err ↓ | mug Acc π/6 ↑ | chair Med-Err ↓ | chair Acc π/6 ↑ "
             "| Mean Med-Err | Mean Acc π/6 |") in md
     assert "| mugs (silhouettes, cpu, step 10) | 20.0 | 0.70 | — | — | 20.0 | 0.70 |" in md

@@ -199,3 +199,57 @@ def test_charts_and_pil_surfaces_draw():
     im = viz._render_pil(*mesh, intrinsics(64, 52.0), R, t, 64, viz.PRED_COLOR)
     covered = (im < 250).any(-1)
     assert 0.1 < covered.mean() < 0.6 and not covered[0].any()   # the box, centred
+
+
+# --------------------------------------------------------------------------- spread, hull, symmetry
+
+def _grid(fn, n=32):
+    c = (np.arange(n) + 0.5) / n - 0.5
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    return fn(x, y, z)
+
+
+def test_shape_spread_is_one_for_one_shape_and_lower_for_many():
+    box = _grid(lambda x, y, z: (abs(x) < 0.3) & (abs(y) < 0.3) & (abs(z) < 0.3))
+    thin = _grid(lambda x, y, z: (abs(x) < 0.1) & (abs(y) < 0.3) & (abs(z) < 0.3))
+    assert M.shape_spread(np.stack([box, box, box])) == 1.0
+    s = M.shape_spread(np.stack([box, thin]))
+    assert abs(s - thin.sum() / box.sum()) < 1e-6
+    assert np.isnan(M.shape_spread(box[None]))
+
+
+def test_the_visual_hull_keeps_what_projects_into_the_mask():
+    from s3d_data.cameras import extrinsics, intrinsics
+    full = np.ones((32, 32, 32), np.float32) * 0.8
+    K = intrinsics(32, 52.0)
+    R, t = extrinsics(0.0, 0.0, 2.0)     # camera on +z: the mask constrains x and y
+    mask = np.zeros((32, 32), np.float32)
+    mask[:, 16:] = 1.0                   # the right half of the image: x > 0
+    hull = M.visual_hull(full, mask[None], K[None], R[None], t[None])[0]
+    x = _grid(lambda x, y, z: x)
+    assert (hull[x > 0.05] == 0.8).all() and (hull[x < -0.05] == 0).all()
+
+
+def test_symmetry_sets_and_the_symmetric_error():
+    from s3d_data.cameras import rotation_from_angles
+    box = _grid(lambda x, y, z: (abs(x) < 0.4) & (abs(y) < 0.3) & (abs(z) < 0.2))
+    cyl = _grid(lambda x, y, z: (x ** 2 + z ** 2 < 0.16) & (abs(y) < 0.4))
+    mug = _grid(lambda x, y, z: (x ** 2 + z ** 2 < 0.04) & (abs(y) < 0.4))
+    handle = mug | _grid(lambda x, y, z: (x > 0.15) & (x < 0.45) & (abs(y) < 0.3) & (abs(z) < 0.08))
+    assert sorted(M.symmetry_set(box, "x")) == [(0.0, False), (0.0, True), (180.0, False),
+                                                (180.0, True)]
+    assert len(M.symmetry_set(cyl)) == 24                       # every 15 deg
+    assert M.symmetry_set(handle, "z") == [(0.0, False), (0.0, True)]
+    # the mirror about x = 0 makes az and -az equivalent; about z = 0, az and 180 - az
+    R = rotation_from_angles(30.0, 20.0)
+    for plane, az in (("x", -30.0), ("z", 150.0)):
+        eq = M.equivalent_rotations(R, [(0.0, False), (0.0, True)], plane)
+        np.testing.assert_allclose(eq[1], rotation_from_angles(az, 20.0), atol=1e-12)
+        assert M.symmetric_rotation_error_deg(rotation_from_angles(az, 20.0), R,
+                                              [(0.0, False), (0.0, True)], plane) < 1e-5
+    # a box's 180 deg turn is forgiven; az 30 has the equivalents 210, -30 and 150,
+    # so az 90 is 60 deg from the nearest
+    sym = M.symmetry_set(box, "x")
+    assert M.symmetric_rotation_error_deg(rotation_from_angles(210.0, 20.0), R, sym, "x") < 1e-5
+    assert abs(M.symmetric_rotation_error_deg(rotation_from_angles(90.0, 20.0), R, sym, "x")
+               - 60.0) < 1e-6

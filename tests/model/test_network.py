@@ -157,3 +157,72 @@ def test_without_the_mean_shape_the_decoder_predicts_the_whole_grid():
                                torch.sigmoid(out["residual"] + 2.0))
     out["voxels"].sum().backward()
     assert model.decoder.up[-1].weight.grad.abs().sum() > 0
+
+
+# --------------------------------------------------------------------------- shape levers
+
+def _basis(k=3, n=32, seed=0):
+    rng = np.random.default_rng(seed)
+    return (rng.standard_normal((k, n, n, n)) * 0.05).astype(np.float32)
+
+
+def test_the_basis_part_is_the_coefficients_times_the_modes():
+    cfg = ModelConfig(width=0.125, basis_size=3, free_residual=False)
+    B = _basis()
+    model = network.build_model(cfg, _meanshape(), (0.0, 40.0), 64, basis=B)
+    code = model.encode(_images(2))
+    c = torch.tensor([[1.0, 0.0, -2.0], [0.0, 0.5, 0.0]])
+    dv = model.residual(code, c)
+    want = np.einsum("bk,kxyz->bxyz", c.numpy(), B)
+    np.testing.assert_allclose(dv.detach().numpy(), want, atol=1e-6)
+    # a fresh head predicts c = 0: exactly the mean shape
+    assert torch.equal(model.compose(model.residual(code)), torch.from_numpy(_meanshape()).expand(2, -1, -1, -1))
+    with pytest.raises(ValueError, match="basis"):
+        network.build_model(cfg, _meanshape(), (0.0, 40.0), 64, basis=_basis(2))
+
+
+@pytest.mark.parametrize("plane,axis", [("x", 1), ("z", 3)])
+def test_mirror_makes_every_shape_symmetric_about_the_plane(plane, axis):
+    cfg = ModelConfig(width=0.125, decoder_init="default", mirror=True)
+    torch.manual_seed(0)
+    model = network.build_model(cfg, _meanshape(), (0.0, 40.0), 64, mirror_plane=plane)
+    V = model(_images(2))["voxels"]
+    assert not torch.equal(V, model.meanshape.expand(2, -1, -1, -1))
+    torch.testing.assert_close(V, V.flip(axis))
+    with pytest.raises(ValueError, match="mirror plane"):
+        network.build_model(cfg, _meanshape(), (0.0, 40.0), 64, mirror_plane=None)
+
+
+@pytest.mark.parametrize("up", [2, 4, 8])
+def test_a_coarse_residual_is_upsampled_and_smooth(up):
+    cfg = ModelConfig(width=0.125, decoder_init="default", residual="logit", residual_upsample=up)
+    torch.manual_seed(0)
+    model = network.build_model(cfg, _meanshape(), (0.0, 40.0), 64)
+    code = model.encode(_images(1))
+    dv = model.residual(code)
+    assert dv.shape == (1, 32, 32, 32)
+    # the trilinear upsampling of a (32 / up)^3 grid, made by fewer up-convolutions
+    dec = model.decoder
+    coarse = dec.up(dec.fc(code).reshape(-1, dec.c0, 4, 4, 4))
+    assert coarse.shape[-1] == 32 // up
+    torch.testing.assert_close(dv, torch.nn.functional.interpolate(
+        coarse, size=(32, 32, 32), mode="trilinear", align_corners=False)[:, 0])
+    assert len(dec.up) < len(network.ShapeDecoder(ModelConfig(width=0.125), 8).up)
+
+
+def test_the_student_head_is_a_choice():
+    cfg = ModelConfig(width=0.125, pose_hypotheses=4, pose_student=True, pose_select="student")
+    model = build_model(cfg, _meanshape())
+    out = model.infer(_images(2))
+    assert out.chosen == "student" and out.student is not None
+    assert out.pose()["R"].shape == (2, 3, 3)
+    torch.testing.assert_close(out.pose()["R"], out.student["R"])
+    assert "student" not in network.S3DNet.select(out.hypotheses, out.choices["selector"])
+
+
+def test_the_paper_residual_adds_without_bounds():
+    cfg = ModelConfig(width=0.125, residual="add")
+    model = build_model(cfg, _meanshape())
+    dv = torch.full((1, 32, 32, 32), 0.7)
+    V = model.compose(dv)
+    torch.testing.assert_close(V, torch.from_numpy(_meanshape())[None] + 0.7)

@@ -176,3 +176,24 @@ def test_ground_truth_projection_matches_rendered_masks(mug_dataset):
     mirrored = soft_iou(project_silhouette(torch.stack(vox).flip(1), torch.stack(K), torch.stack(R),
                                            torch.stack(t), 64, depth_samples=64), torch.stack(masks))
     assert float(mirrored.median()) < float(iou.median()) - 0.1
+
+
+def test_drc_rays_stop_with_the_probability_of_their_samples():
+    # a uniform grid of occupancy p: a ray crossing the cube sees S samples of p
+    R, t = extrinsics(torch.tensor([0.0]), torch.tensor([0.0]), 2.0)
+    K = intrinsics(16, 40.0)[None]
+    V = torch.full((1, 32, 32, 32), 0.1)
+    drc = project_silhouette(V, K, R, t, 16, 32, ray="drc")
+    mx = project_silhouette(V, K, R, t, 16, 32)
+    centre = drc[0, 8, 8]
+    assert torch.isclose(centre, torch.tensor(1 - 0.9 ** 32), atol=1e-4)
+    assert torch.allclose(mx[0, 8, 8], torch.tensor(0.1))
+    # every cell along the central ray gets a gradient, not only the largest sample's
+    reached = {}
+    for ray in ("drc", "max"):
+        V = torch.full((1, 32, 32, 32), 0.1, requires_grad=True)
+        project_silhouette(V, K, R, t, 16, 32, ray=ray)[0, 8, 8].backward()
+        reached[ray] = int((V.grad[0].sum((0, 1)) > 0).sum())
+    assert reached["drc"] == 32 and reached["max"] < 16
+    with pytest.raises(ValueError, match="ray"):
+        project_silhouette(V, K, R, t, 16, 32, ray="mean")
