@@ -65,12 +65,12 @@ demo: install
 
 # The full protocol per category: dataset of the spec's size (LIMIT=n for
 # fewer), the self-supervised run, the 3D-supervised baseline, the mean-shape
-# baseline, evaluation.  ABLATIONS=1 adds the ablations; the same command
-# again resumes where it stopped.
+# baseline, evaluation.  ABLATIONS=1 adds the paper's ablations, DIAGNOSTICS=1
+# the true-pose rows; the same command again resumes where it stopped.
 reproduce: install
 	$(BIN)/s3d-reproduce --out $(REPRO_OUT) --categories "$(CATEGORIES)" --config $(CONFIG) \
 		$(if $(LIMIT),--limit $(LIMIT)) $(if $(STEPS),--steps $(STEPS)) $(if $(ABLATIONS),--ablations) \
-		--workers $(WORKERS) --device $(DEVICE)
+		$(if $(DIAGNOSTICS),--diagnostics) --workers $(WORKERS) --device $(DEVICE)
 
 render: install
 	$(BIN)/s3d-data render render_specs/$(CATEGORY).toml --out $(OUT) $(render_args)

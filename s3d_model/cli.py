@@ -245,9 +245,12 @@ def _names(text):
                    "derives from it.")
 @click.option("--methods", default="selfsup voxels", show_default=True,
               help="Runs per category: selfsup (silhouettes only), voxels (3D supervision), "
-                   "no-meanshape, no-pose-first, views24.")
+                   "no-meanshape, no-pose-first, views24, truepose, truepose-views24.")
 @click.option("--ablations", is_flag=True,
-              help="Add the ablations: no-meanshape, no-pose-first, views24.")
+              help="Add the paper's ablations: no-meanshape, no-pose-first, views24.")
+@click.option("--diagnostics", is_flag=True,
+              help="Add the rows that split pose from shape: truepose, truepose-views24 "
+                   "(silhouettes through the true camera, one view and 24 per instance).")
 @click.option("--limit", type=click.IntRange(min=1), default=None,
               help="Models per dataset.  [default: the spec's count]")
 @click.option("--steps", type=click.IntRange(min=1), default=None,
@@ -270,14 +273,15 @@ def _names(text):
 @click.version_option(package_name="s3d")
 @_clean_errors("s3d-reproduce", _reproduce_errors,
                "interrupted; run the same command again to resume")
-def reproduce_main(out, categories, config, methods, ablations, limit, steps, specs, workers,
+def reproduce_main(out, categories, config, methods, ablations, diagnostics, limit, steps, specs, workers,
                    backend, device, views, no_pictures, no_eval, quiet):
     """The paper's protocol per category: dataset, mean shape, the self-supervised
     run and the 3D-supervised baseline (and the ablations), one evaluation of
     all, and results.md with Tables 1 and 2 beside the paper's numbers.
     Resumable: run the same command again after an interruption."""
-    from .reproduce import METHODS, reproduce  # after _need_torch (see above)
-    chosen = _names(methods) + ([m for m, v in METHODS.items() if v.ablation] if ablations else [])
+    from .reproduce import methods_of, reproduce  # after _need_torch (see above)
+    chosen = (_names(methods) + (methods_of("ablation") if ablations else [])
+              + (methods_of("diagnostic") if diagnostics else []))
     chosen = list(dict.fromkeys(chosen))
     done = reproduce(out, _names(categories), config=config, methods=chosen, limit=limit,
                      steps=steps, specs=specs, workers=workers, backend=backend, device=device,

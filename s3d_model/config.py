@@ -304,35 +304,45 @@ def scaled(units: int, width: float) -> int:
 # --------------------------------------------------------------------------- presets
 
 PRESETS: dict[str, dict] = {
-    # A few steps in seconds: the test suite's end-to-end run.
+    # A few steps in seconds: the test suite's end-to-end run, with the cpu
+    # recipe's shape parameterisation (a small basis) so the tests exercise it.
     "smoke": {
         "name": "smoke", "steps": 6, "pose_steps": 3, "log_every": 1, "val_every": 3,
-        "checkpoint_every": 3,
-        "model": {"width": 0.0625, "decoder_fc": 1024, "pose_hypotheses": 4},
+        "checkpoint_every": 3, "lr_decoder": 1e-3, "residual_l2": 0.0, "basis_prior": 1e-3,
+        "model": {"width": 0.0625, "decoder_fc": 1024, "pose_hypotheses": 4,
+                  "residual_bound": 0.0, "basis_size": 4, "free_residual": False},
         "data": {"batch_size": 4, "silhouette_size": 16, "depth_samples": 16,
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
                  "val_views_per_instance": 1, "val_models": 4},
     },
-    # Trains on 2 shared CPU cores in about half an hour (28 min wall measured on
-    # 600 procedural mugs; evidence and the runs behind every value: docs/TRAINING.md).
+    # The default recipe, on 2 CPU cores (1 thread per run: about 45 min for 600
+    # procedural mugs).  The shape is the mean shape plus 32 modes of the train
+    # split's voxels (a PCA basis) with a unit-Gaussian prior on their
+    # coefficients, in place of the paper's per-voxel residual: evidence and the
+    # runs behind every value in docs/TRAINING.md.
     "cpu": {
         "name": "cpu", "steps": 2500, "pose_steps": 1000, "log_every": 10, "val_every": 250,
-        "checkpoint_every": 250, "lr_encoder": 1e-3, "lr_pose": 1e-3, "lr_decoder": 1e-4,
-        "stage2_encoder_lr_scale": 0.1, "residual_l2": 1.0,
-        "model": {"width": 0.25, "pose_hypotheses": 8, "residual_bound": 0.5,
-                  "pose_select": "silhouette"},
+        "checkpoint_every": 250, "lr_encoder": 1e-3, "lr_pose": 1e-3, "lr_decoder": 1e-3,
+        "stage2_encoder_lr_scale": 0.1, "residual_l2": 0.0, "basis_prior": 1e-3,
+        "model": {"width": 0.25, "pose_hypotheses": 8, "residual_bound": 0.0,
+                  "basis_size": 32, "free_residual": False, "pose_select": "silhouette"},
         "data": {"batch_size": 32, "silhouette_size": 32, "depth_samples": 32,
                  "hypothesis_size": 32, "hypothesis_depth_samples": 16,
                  "val_views_per_instance": 2, "val_models": 64},
     },
-    # The paper's layer sizes and pose stage (300K steps) at full resolution: a GPU run
-    # (not run; its recipe follows the cpu evidence: residual_l2 and re-projection choice).
+    # The paper's recipe as the authors' released inference code
+    # (mees/self-supervised-3D, ss3d/imageTo3D.py) builds it: FC 1024/1024/512
+    # after the LeakyReLU encoder (the paper's text says 512/512/256), a decoder
+    # FC of 4x4x4x512 units (the text: 512), one pose regressor, the residual
+    # added to the mean shape (eq. 1), the silhouette L2 alone, 300K pose-first
+    # steps: a GPU run, kept so that the reproduction is honest (docs/TRAINING.md
+    # lists where `cpu` departs from it).
     "paper": {
         "name": "paper", "steps": 400_000, "pose_steps": 300_000, "log_every": 50,
         "val_every": 2000, "checkpoint_every": 2000, "lr_encoder": 1e-4, "lr_pose": 1e-4,
-        "lr_decoder": 1e-4, "stage2_encoder_lr_scale": 0.1, "residual_l2": 1.0,
-        "model": {"width": 1.0, "pose_hypotheses": 8, "residual_bound": 0.5,
-                  "pose_select": "silhouette"},
+        "lr_decoder": 1e-4, "stage2_encoder_lr_scale": 1.0, "residual_l2": 0.0,
+        "model": {"width": 1.0, "bottleneck": (1024, 1024, 512), "decoder_fc": 32768,
+                  "pose_hypotheses": 1, "residual": "add", "residual_bound": 0.0},
         "data": {"batch_size": 64, "silhouette_size": 64, "depth_samples": 64,
                  "hypothesis_size": 32, "hypothesis_depth_samples": 32},
     },

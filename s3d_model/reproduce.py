@@ -52,28 +52,48 @@ class Method:
     """Row label in the tables."""
     overrides: dict
     """Keys changed from the base config (tables merge key by key)."""
-    ablation: bool
-    """Part of the ablations (``--ablations``), not of the main protocol."""
+    group: str
+    """``main`` (the default protocol), ``ablation`` (``--ablations``: the
+    paper's) or ``diagnostic`` (``--diagnostics``: rows that split pose from
+    shape)."""
 
+
+GROUPS = ("main", "ablation", "diagnostic")
+
+# The true camera from the first step: no pose to learn, so there is no
+# pose-first stage and the encoder keeps its rate.
+_TRUE_POSE = {"pose_steps": 0, "stage2_encoder_lr_scale": 1.0, "data": {"pose": "true"}}
 
 METHODS: dict[str, Method] = {
-    "selfsup": Method("Ours: silhouettes only", {}, False),
-    # The 3D-supervised upper bound: the same network trained on the true voxels
-    # (BCE) and the true pose from the first step; its decoder is unbounded
-    # (logit residual) since nothing here can trade shape for pose.
+    "selfsup": Method("Ours: silhouettes only", {}, "main"),
+    # The 3D-supervised reference: the same network, parameterised as the
+    # self-supervised one (same residual, basis and decoder), trained on the
+    # true voxels (BCE) and the true pose from the first step, so that the two
+    # rows differ in the loss alone.
     "voxels": Method("3D supervision (voxels + pose)", {
-        "supervision": "voxels", "pose_steps": 0, "lr_decoder": 1e-3,
-        "stage2_encoder_lr_scale": 1.0, "residual_l2": 0.0,
-        "model": {"residual": "logit", "residual_bound": 0.0, "pose_select": "selector"}},
-        False),
+        "supervision": "voxels", "pose_steps": 0, "stage2_encoder_lr_scale": 1.0,
+        "model": {"pose_select": "selector"}}, "main"),
     # The paper's ablations: one factor each.  Without the mean shape the decoder
-    # predicts the whole grid (sigmoid); a bound or penalty on its output would
-    # then mean something else, so both are off.
+    # predicts the whole grid (sigmoid) from a free residual; a bound or penalty
+    # on its output would then mean something else, so both are off.
     "no-meanshape": Method("Ours w/o mean shape", {
-        "residual_l2": 0.0, "model": {"shape_prior": "none", "residual_bound": 0.0}}, True),
-    "no-pose-first": Method("Ours w/o pose-first stage", {"pose_steps": 0}, True),
-    "views24": Method("Ours, 24 views per instance", {"data": {"views_per_instance": 24}}, True),
+        "residual_l2": 0.0, "basis_prior": 0.0,
+        "model": {"shape_prior": "none", "residual_bound": 0.0, "basis_size": 0,
+                  "free_residual": True}}, "ablation"),
+    "no-pose-first": Method("Ours w/o pose-first stage", {"pose_steps": 0}, "ablation"),
+    "views24": Method("Ours, 24 views per instance", {"data": {"views_per_instance": 24}},
+                      "ablation"),
+    # Shape alone: silhouettes seen through the true camera.
+    "truepose": Method("Silhouettes through the true pose", _TRUE_POSE, "diagnostic"),
+    "truepose-views24": Method("Silhouettes through the true pose, 24 views per instance", {
+        **_TRUE_POSE, "data": {"pose": "true", "views_per_instance": 24}}, "diagnostic"),
 }
+
+
+def methods_of(group: str) -> list[str]:
+    """The :data:`METHODS` keys of one of :data:`GROUPS`."""
+    return [m for m, v in METHODS.items() if v.group == group]
+
 
 # The paper's ShapeNet results (Mees et al., IROS 2019) as the targets of this
 # project quote them: viewpoint median error (degrees) and Acc pi/6 of the
@@ -284,26 +304,52 @@ def results_markdown(reports, times=None, machine_line=None) -> str:
     first = {c: next(by[(c, m)] for m in order if (c, m) in by) for c in cats}
     lines.append("| Mean shape | " + " | ".join(_fmt(first[c]["meanshape_iou"], 3)
                                                   for c in cats) + " |")
+    lines.append("| Single-view visual hull (mean shape carved by the mask, true camera; "
+                 "no network) | " + " | ".join(_fmt(first[c].get("visual_hull_iou"), 3)
+                                               for c in cats) + " |")
     for m in order:
         cells = [_fmt(by[(c, m)]["iou"], 3) if (c, m) in by else "—" for c in cats]
         lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append("### Table 2: viewpoint, median geodesic error (°) ↓ / Acc π/6 ↑ (test split)")
+    lines.append("### Table 1c: spread of the predicted shapes, mean pairwise voxel IoU of "
+                 "the test instances (1.0: one shape for every input)")
     lines.append("")
-    lines.append("| Method | " + " | ".join(f"{c} ours | {c} paper" for c in cats) + " |")
-    lines.append("|---" * (2 * len(cats) + 1) + "|")
+    lines.append("| Method | " + " | ".join(cats) + " |")
+    lines.append("|---" * (len(cats) + 1) + "|")
+    lines.append("| True shapes | " + " | ".join(_fmt(first[c].get("spread_iou_true"), 3)
+                                                   for c in cats) + " |")
+    for m in order:
+        cells = [_fmt(by[(c, m)].get("spread_iou"), 3) if (c, m) in by else "—" for c in cats]
+        lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("### Table 2: viewpoint, median geodesic error (°) ↓ / Acc π/6 ↑ (test "
+                 "split): the paper's metric, the symmetry-aware one (smallest error over "
+                 "the rotations and mirror that map the object onto itself), the paper's "
+                 "numbers")
+    lines.append("")
+    lines.append("| Method | " + " | ".join(f"{c} ours | {c} symmetry-aware | {c} paper"
+                                            for c in cats) + " |")
+    lines.append("|---" * (3 * len(cats) + 1) + "|")
     lines.append("| Constant pose (best on val) | " + " | ".join(
         f"{_fmt(first[c]['constant_pose_median_deg'], 1)} / "
-        f"{_fmt(first[c]['constant_pose_acc_pi6'], 2)} | —" for c in cats) + " |")
+        f"{_fmt(first[c]['constant_pose_acc_pi6'], 2)} | — | —" for c in cats) + " |")
     for m in order:
         cells = []
         for c in cats:
             r = by.get((c, m))
             cells.append("—" if r is None else
                          f"{_fmt(r['pose_median_deg'], 1)} / {_fmt(r['pose_acc_pi6'], 2)}")
+            cells.append("—" if r is None or r.get("pose_sym_median_deg") is None else
+                         f"{_fmt(r['pose_sym_median_deg'], 1)} / "
+                         f"{_fmt(r['pose_sym_acc_pi6'], 2)}")
             paper = PAPER_POSE.get(c) if m == "selfsup" else None
             cells.append(f"{paper[0]:.1f} / {paper[1]:.2f}" if paper else "—")
         lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
+    shares = [f"{c} {100 * first[c]['pose_symmetric_views_frac']:.0f} %" for c in cats
+              if first[c].get("pose_symmetric_views_frac") is not None]
+    if shares:
+        lines += ["", "Test views whose object has a symmetry besides the identity: "
+                  + ", ".join(shares) + "."]
     lines.append("")
     lines.append("### Runs")
     lines.append("")

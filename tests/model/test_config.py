@@ -19,13 +19,17 @@ def test_presets_load_and_match_their_toml_files(name):
     assert load_config(CONFIG_DIR / f"{name}.toml") == cfg
 
 
-def test_paper_preset_keeps_the_paper_layer_sizes():
-    m = preset("paper").model
+def test_paper_preset_keeps_the_authors_network():
+    # As mees/self-supervised-3D's ss3d/imageTo3D.py builds it.
+    cfg = preset("paper")
+    m = cfg.model
     assert m.width == 1.0
     assert m.encoder_channels == (64, 128, 256)
-    assert m.bottleneck == (512, 512, 256)
-    assert m.decoder_fc == 512 and m.decoder_channels == (256, 128)
-    assert preset("paper").data.silhouette_size == 64
+    assert m.bottleneck == (1024, 1024, 512)
+    assert m.decoder_fc == 4 * 4 * 4 * 512 and m.decoder_channels == (256, 128)
+    assert m.pose_hypotheses == 1 and m.residual == "add" and m.basis_size == 0
+    assert cfg.residual_l2 == 0.0 and cfg.pose_steps == 300_000
+    assert cfg.data.silhouette_size == 64
 
 
 def test_every_field_has_a_docstring():
@@ -113,9 +117,11 @@ def test_example_configs_ship_with_the_package(name):
 @pytest.mark.parametrize("key", ["model.pose_select_shape", "data.hypothesis_shape"])
 def test_no_mean_shape_refuses_what_would_project_it(key):
     section, name = key.split(".")
-    cfg = {"base": "cpu", "model": {"shape_prior": "none"}}
+    # Without the mean shape there is no basis about it: a free residual.
+    free = {"shape_prior": "none", "basis_size": 0, "free_residual": True}
+    cfg = {"base": "cpu", "basis_prior": 0.0, "model": dict(free)}
     cfg.setdefault(section, {})[name] = "meanshape"
     with pytest.raises(ConfigError, match=rf'\[{section}\] {name} = "meanshape" needs'):
         config_from_dict(cfg)
-    assert config_from_dict({"base": "cpu", "model": {"shape_prior": "none"}}).model.shape_prior \
-        == "none"
+    assert config_from_dict({"base": "cpu", "basis_prior": 0.0,
+                             "model": free}).model.shape_prior == "none"

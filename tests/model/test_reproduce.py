@@ -23,6 +23,14 @@ def test_each_method_changes_only_its_factor():
     cfgs = {m: method_config(base, m) for m in METHODS}
     assert cfgs["selfsup"].to_dict() == base.to_dict()
     assert cfgs["voxels"].supervision == "voxels" and cfgs["voxels"].pose_steps == 0
+    # The 3D-supervised row differs from ours in the loss alone: same network.
+    assert cfgs["voxels"].model == base.model.replace(pose_select="selector")
+    assert cfgs["voxels"].residual_l2 == base.residual_l2
+    assert cfgs["voxels"].basis_prior == base.basis_prior
+    tp, tp24 = cfgs["truepose"], cfgs["truepose-views24"]
+    assert tp.data.pose == "true" and tp.pose_steps == 0 and tp.model == base.model
+    assert tp.supervision == "silhouette" and tp.data.views_per_instance == 1
+    assert tp24.data.pose == "true" and tp24.data.views_per_instance == 24
     assert cfgs["no-pose-first"].pose_steps == 0
     assert cfgs["no-pose-first"].replace(pose_steps=base.pose_steps,
                                          name="cpu").to_dict() == base.to_dict()
@@ -58,7 +66,7 @@ def test_protocol_end_to_end_then_resumed(mug_dataset, tmp_path):
                  progress=False, stop_after=3, log=lambda m: None)
     assert part["status"] == "stopped" and part["step"] == 3
 
-    methods = ["selfsup", "voxels", "no-meanshape", "no-pose-first"]
+    methods = ["selfsup", "voxels", "no-meanshape", "no-pose-first", "truepose"]
     done = reproduce(out, ["mug"], config="smoke", methods=methods, limit=N_MUGS,
                      specs=REPO / "render_specs", views_per_instance=1, progress=False,
                      log=lambda m: None)
