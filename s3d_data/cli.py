@@ -235,7 +235,7 @@ def doctor():
 
 @main.command()
 @click.argument("images_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--masks", "masks", type=click.Path(file_okay=False, path_type=Path),
+@click.option("--mask", "--masks", "masks", type=click.Path(file_okay=False, path_type=Path),
               help="Folder of object masks matched by stem: IMAGES_DIR/a/IMG.jpg <-> MASKS/a/IMG.png.")
 @click.option("--category", required=True, help="Category name; the dataset goes to OUT/<category>/.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("data"),
@@ -261,9 +261,9 @@ def images(images_dir, masks, category, out, margin, size, pix3d, overwrite, qui
     in the manifest with a reason), 2 for bad input or nothing usable, else 0.
     """
     if pix3d is not None and masks is not None:
-        raise SpecError("--masks is not used with --pix3d (Pix3D names each mask)")
+        raise SpecError("--mask is not used with --pix3d (Pix3D names each mask)")
     if pix3d is None and masks is None:
-        raise SpecError("give --masks MASKS_DIR (or --pix3d pix3d.json)")
+        raise SpecError("give --mask MASKS_DIR (or --pix3d pix3d.json)")
     try:
         summary = build_images(images_dir, out, category, masks_dir=masks, pix3d=pix3d,
                                margin=margin, size=size, overwrite=overwrite, progress=not quiet)

@@ -803,7 +803,7 @@ def _inputs(images_dir: Path, out_dir: Path, category: str, masks_dir, pix3d):
                   "other_category": counts["other_category"]}
         return items, source, rejected, filtered, counts["other_category"]
     if masks_dir is None:
-        raise ImageSourceError("--masks MASKS_DIR is needed (or --pix3d pix3d.json)")
+        raise ImageSourceError("--mask MASKS_DIR is needed (or --pix3d pix3d.json)")
     items = photo_items(images_dir, Path(masks_dir), exclude=[out_dir])
     return items, {"type": "photos", "images": str(images_dir), "masks": str(masks_dir)}, [], [], 0
 

@@ -191,9 +191,11 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("run_dir", type=click.Path(path_type=Path))
 @click.argument("image", type=click.Path(path_type=Path))
-@click.option("--mask", type=click.Path(path_type=Path), default=None,
+@click.option("--mask", "--masks", "mask", type=click.Path(path_type=Path), default=None,
               help="Mask of the object (same size as IMAGE; white = object); with a folder "
-                   "of images, a folder of masks.  Without it a PNG's alpha is used, if any.")
+                   "of images, a folder of masks (MASKS/<stem>.png, as `s3d-data images "
+                   "--mask`); `auto`: from the colour of the image's border, for an object "
+                   "on a plain background.  Without it a PNG's alpha is used, if any.")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="Output directory (a folder of images: one sub-directory per image).  "
                    "[default: ./<IMAGE stem>.s3d]")
@@ -219,15 +221,25 @@ def predict_main(run_dir, image, mask, out, size_m, threshold, fill, n_points, d
     voxels.npy, mesh.obj, mesh.ply, points.ply, pose.json and preview.png."""
     from .predict import predict  # after _need_torch (see above)
     log = (lambda msg: None) if quiet else (lambda msg: click.echo(msg, err=True))
-    done = predict(run_dir, image, mask, out, size_m=size_m, threshold=threshold,
-                   fill=fill, n_points=n_points, device=device, preview=not no_preview,
-                   log=log)
+    if mask is not None and str(mask) == "auto":
+        mask = "auto"
+    done, failed = predict(run_dir, image, mask, out, size_m=size_m, threshold=threshold,
+                           fill=fill, n_points=n_points, device=device,
+                           preview=not no_preview, progress=not quiet, log=log)
     if not quiet:
         for d, pose in done:
             click.echo(f"{pose['input']['image']} -> {d}: az {pose['azimuth_deg']:.1f} deg, "
                        f"el {pose['elevation_deg']:.1f} deg; surface at {pose['threshold']:g} "
                        f"({pose['threshold_source']}), {pose['n_faces']} faces, "
                        f"{pose['n_points']} points in {pose['units']}")
+    for _, reason in failed:
+        click.echo(f"s3d-predict: {reason}", err=True)
+    if Path(image).is_dir():
+        click.echo(f"s3d-predict: {len(done)} of {len(done) + len(failed)} images predicted"
+                   + (f"; {len(failed)} could not be (listed above)" if failed else ""),
+                   err=True)
+    if failed:
+        sys.exit(1)
 
 
 def _names(text):

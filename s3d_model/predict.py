@@ -1,8 +1,11 @@
 """``s3d-predict``: shape and viewpoint of the object in an image.
 
 Input: a rendered view at the network's size (64 x 64, used as is), or a
-photo with a mask of the object (a separate image of the same size, or the
-photo's alpha channel).  With a mask the image is composited onto white (as
+photo of any size with a mask of the object (a separate image of the same
+size, the photo's alpha channel, or ``auto``: :func:`auto_mask`, for an
+object on a plain background).  A folder of photos (and one of masks) is
+predicted image by image: a bad pair is reported by name and the rest
+complete.  From Python: ``load_predictor(run).predict(rgb, mask)``.  With a mask the image is composited onto white (as
 the renders' background), cropped to a square around the mask's bounding box
 so that the object fills ``fill`` of the side (the paper's way of cancelling
 the translation of real images; ``fill`` defaults to how much of a rendered
@@ -41,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from PIL import Image, UnidentifiedImageError
+from tqdm import tqdm
 
 from s3d_data.files import atomic_write_bytes, png_bytes, staged_dir
 
@@ -90,6 +94,36 @@ class Predictor:
     @property
     def distance(self) -> float:
         return self.record.camera.distance
+
+    def predict(self, rgb, mask=None, size_m=None, n_points=DEFAULT_POINTS, seed=0) -> dict:
+        """Shape and viewpoint of one image, as ``s3d-predict`` writes them.
+
+        rgb: (H, W, 3) uint8, any size (a photo needs a mask; a square
+        rendered view may go in without one); mask: (H, W) float in [0, 1],
+        ``"auto"`` (:func:`auto_mask`, an object on a plain background) or
+        None.  Returns {"occupancy": (N, N, N) float32 indexed [x, y, z],
+        "vertices": (V, 3), "faces": (F, 3), "points": (n_points, 3) (metres
+        with ``size_m``, else normalised units), "pose": the dict of
+        pose.json, "network_input": (S, S, 3) uint8}.
+        """
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise PredictError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        if isinstance(mask, str):
+            if mask != "auto":
+                raise PredictError(f"mask {mask!r}: give an array, 'auto' or None")
+            mask = auto_mask(rgb)
+        elif mask is not None:
+            mask = np.clip(np.asarray(mask, dtype=np.float32), 0.0, 1.0)
+            if mask.shape != rgb.shape[:2]:
+                raise PredictError(f"the mask is {mask.shape} but the image {rgb.shape[:2]}")
+            if not (mask > 0.5).any():
+                raise PredictError("the mask is empty (no pixel above 0.5)")
+        net, net_mask, info = prepare_input(rgb, mask, self.image_size, self.fill)
+        res = run_network(self, net[None], None if net_mask is None else net_mask[None])[0]
+        out = prediction_of(res, self, info, size_m, n_points, seed)
+        out["network_input"] = net
+        return out
 
 
 # --------------------------------------------------------------------------- run
@@ -201,6 +235,52 @@ def _resize(img, size):
     return np.asarray(im.resize((size, size), method))
 
 
+AUTO_BORDER = 0.04
+"""``--mask auto``: the share of each image side whose outer strip is the
+background sample."""
+AUTO_PLAIN_MAX = 0.06
+"""``--mask auto`` refuses a border whose colours spread more than this (the
+90th percentile of their distance to the border's median colour, RGB in
+[0, 1]): not a plain background."""
+AUTO_MIN_DISTANCE = 0.12
+"""The least colour distance from the background that counts as object."""
+
+
+def auto_mask(rgb) -> np.ndarray:
+    """Mask of an object on a plain background, from a colour model of the
+    image's border: the border strip (``AUTO_BORDER`` of each side) gives the
+    background's median colour c and spread d90 (the 90th percentile of
+    |x - c| over the strip); a pixel is object where |x - c| > max(3 d90,
+    ``AUTO_MIN_DISTANCE``).  The largest connected part, holes filled, is
+    the mask.
+
+    rgb: (H, W, 3) uint8.  Returns (H, W) float32 in {0, 1}.  Raises
+    :class:`PredictError` where the border is not plain (d90 >
+    ``AUTO_PLAIN_MAX``) or nothing stands out from it.
+    """
+    from scipy import ndimage
+
+    x = np.asarray(rgb, dtype=np.float32) / 255.0
+    H, W = x.shape[:2]
+    b = max(1, int(round(AUTO_BORDER * min(H, W))))
+    strip = np.concatenate([x[:b].reshape(-1, 3), x[-b:].reshape(-1, 3),
+                            x[:, :b].reshape(-1, 3), x[:, -b:].reshape(-1, 3)])
+    c = np.median(strip, axis=0)
+    d90 = float(np.percentile(np.linalg.norm(strip - c, axis=1), 90))
+    if d90 > AUTO_PLAIN_MAX:
+        raise PredictError(f"--mask auto: the image's border is not a plain background (its "
+                           f"colours spread {d90:.2f} > {AUTO_PLAIN_MAX}); give a mask image "
+                           f"(--mask FILE or a folder of masks)")
+    fg = np.linalg.norm(x - c, axis=2) > max(3.0 * d90, AUTO_MIN_DISTANCE)
+    labels, n = ndimage.label(fg)
+    if n == 0:
+        raise PredictError("--mask auto: nothing in the image stands out from its border's "
+                           "colour; give a mask image")
+    sizes = ndimage.sum(fg, labels, index=np.arange(1, n + 1))
+    part = labels == (1 + int(np.argmax(sizes)))
+    return ndimage.binary_fill_holes(part).astype(np.float32)
+
+
 def prepare_input(rgb, mask, size, fill=None, margin_color=255):
     """(network input (size, size, 3) uint8, its mask (size, size) float32
     or None, how it was made (dict)).
@@ -262,8 +342,17 @@ def _mask_candidates(image: Path, mask_dir: Path):
     return None
 
 
+@dataclass(frozen=True)
+class NoMask:
+    """The mask of an image that a given masks folder does not have."""
+
+    folder: Path
+
+
 def collect_inputs(image, mask=None):
-    """[(image path, mask path or None)] for a file or a folder of images.
+    """[(image path, its mask)] for a file or a folder of images; a mask is
+    a path, ``"auto"`` (:func:`auto_mask`), :class:`NoMask` (a masks folder
+    was given but holds none for the image) or None (none asked for).
 
     A folder: every image in it (sorted) that is not itself a mask
     (``*.mask.*``, ``*_mask.*``, ``*-mask.*``); each image's mask is
@@ -271,31 +360,52 @@ def collect_inputs(image, mask=None):
     it, or in the folder ``--mask`` (also plain ``<stem>.<ext>`` there).
     """
     image = Path(image)
+    auto = mask is not None and str(mask) == "auto"
     if image.is_dir():
-        if mask is not None and not Path(mask).is_dir():
+        if mask is not None and not auto and not Path(mask).is_dir():
             raise PredictError(f"{mask}: with a folder of images, --mask must be a folder of "
-                               "masks")
+                               "masks (or auto)")
         files = sorted(p for p in image.iterdir()
                        if p.is_file() and p.suffix.lower() in IMAGE_EXTS and not _is_mask_name(p))
         if not files:
             raise PredictError(f"{image}: no images ({', '.join(IMAGE_EXTS)}) in the folder")
-        mdir = Path(mask) if mask is not None else image
-        return [(p, _mask_candidates(p, mdir)) for p in files]
+        if auto:
+            return [(p, "auto") for p in files]
+        if mask is None:
+            return [(p, _mask_candidates(p, image)) for p in files]
+        return [(p, _mask_candidates(p, Path(mask)) or NoMask(Path(mask))) for p in files]
     if not image.exists():
         raise PredictError(f"{image}: no such image file")
+    if auto:
+        return [(image, "auto")]
     if mask is not None and Path(mask).is_dir():
         raise PredictError(f"{mask}: is a folder; give the mask image of {image.name}")
     return [(image, Path(mask) if mask is not None else None)]
 
 
 def load_input(image, mask, predictor: Predictor):
-    """(network input, its mask or None, original rgb, preparation info)."""
+    """(network input, its mask or None, original rgb, preparation info) of
+    an image and its mask (as :func:`collect_inputs` gives them)."""
     rgb, alpha = read_image(image)
-    m = read_mask(mask, rgb.shape[:2]) if mask is not None else alpha
+    if isinstance(mask, NoMask):
+        raise PredictError(f"{image}: no mask in {mask.folder} (looked for "
+                           f"{Path(image).stem}{{,{','.join(MASK_MARKS)}}}.png and the other "
+                           f"image extensions)")
+    if mask == "auto":
+        try:
+            m = auto_mask(rgb)
+        except PredictError as e:
+            raise PredictError(f"{image}: {e}") from None
+    else:
+        m = read_mask(mask, rgb.shape[:2]) if mask is not None else alpha
     if m is not None and mask is None and not (m > 0.5).any():
         raise PredictError(f"{image}: the alpha channel (used as the mask) is empty")
-    net, net_mask, info = prepare_input(rgb, m, predictor.image_size, predictor.fill)
-    info.update(image=str(image), mask=str(mask) if mask is not None else
+    try:
+        net, net_mask, info = prepare_input(rgb, m, predictor.image_size, predictor.fill)
+    except PredictError as e:
+        raise PredictError(f"{image}: {e}") from None
+    info.update(image=str(image), mask="auto (border colour)" if mask == "auto" else
+                str(mask) if mask is not None else
                 ("alpha channel" if m is not None else None))
     return net, net_mask, rgb, info
 
@@ -385,19 +495,18 @@ def _write_dir(out_dir: Path, files: dict):
             atomic_write_bytes(stage / name, data)
 
 
-def outputs_of(result, predictor: Predictor, net_rgb, orig_rgb, info, size_m=None,
-               n_points=DEFAULT_POINTS, seed=0, preview=True):
-    """{file name: bytes} of one prediction (see the module docstring)."""
+def prediction_of(result, predictor: Predictor, info, size_m=None, n_points=DEFAULT_POINTS,
+                  seed=0) -> dict:
+    """{"occupancy", "vertices", "faces", "points", "pose"} of one network
+    result (see :meth:`Predictor.predict`)."""
     th = predictor.threshold
     verts, faces = E.surface_mesh(result["occupancy"], th)
     scale = float(size_m) if size_m else 1.0
     pts = E.sample_surface(verts, faces, n_points, seed) * scale
-    buf = io.BytesIO()
-    np.save(buf, result["occupancy"].astype(np.float32), allow_pickle=False)
-    t = [0.0, 0.0, predictor.distance]
     pose = {
         "azimuth_deg": result["azimuth"], "elevation_deg": result["elevation"],
-        "R": np.asarray(result["R"]).tolist(), "t": t, "K": predictor.K.tolist(),
+        "R": np.asarray(result["R"]).tolist(), "t": [0.0, 0.0, predictor.distance],
+        "K": predictor.K.tolist(),
         "convention": "OpenCV camera (x right, y down, z forward): x_cam = R @ x_obj + t; "
                       "object frame y up, normalised to longest side 1 (CONVENTIONS.md). "
                       "t is the rendered camera's; for a cropped photo only R is meaningful.",
@@ -409,19 +518,31 @@ def outputs_of(result, predictor: Predictor, net_rgb, orig_rgb, info, size_m=Non
         "input": info, "run": str(predictor.run_dir), "step": predictor.step,
         "fov_deg": predictor.record.camera.fov_deg,
     }
+    return {"occupancy": result["occupancy"], "vertices": verts * scale, "faces": faces,
+            "points": pts, "pose": pose}
+
+
+def outputs_of(result, predictor: Predictor, net_rgb, orig_rgb, info, size_m=None,
+               n_points=DEFAULT_POINTS, seed=0, preview=True):
+    """({file name: bytes}, pose) of one prediction (see the module docstring)."""
+    p = prediction_of(result, predictor, info, size_m, n_points, seed)
+    buf = io.BytesIO()
+    np.save(buf, p["occupancy"].astype(np.float32), allow_pickle=False)
     files = {
         "voxels.npy": buf.getvalue(),
-        "mesh.obj": obj_text(verts * scale, faces).encode(),
-        "mesh.ply": ply_text(verts * scale, faces).encode(),
-        "points.ply": ply_text(pts, None, "s3d-predict surface points").encode(),
-        "pose.json": (json.dumps(pose, indent=1) + "\n").encode(),
+        "mesh.obj": obj_text(p["vertices"], p["faces"]).encode(),
+        "mesh.ply": ply_text(p["vertices"], p["faces"]).encode(),
+        "points.ply": ply_text(p["points"], None, "s3d-predict surface points").encode(),
+        "pose.json": (json.dumps(p["pose"], indent=1) + "\n").encode(),
     }
     if preview:
+        scale = float(size_m) if size_m else 1.0
         title = (f"{Path(info['image']).name}: az {result['azimuth']:.1f} deg, el "
-                 f"{result['elevation']:.1f} deg; surface at {th:g}")
-        img = preview_image(orig_rgb, net_rgb, result, predictor, (verts, faces), title)
+                 f"{result['elevation']:.1f} deg; surface at {predictor.threshold:g}")
+        img = preview_image(orig_rgb, net_rgb, result, predictor,
+                            (p["vertices"] / scale, p["faces"]), title)
         files["preview.png"] = png_bytes(img)
-    return files, pose
+    return files, p["pose"]
 
 
 def default_out(image: Path, batch: bool) -> Path:
@@ -431,11 +552,16 @@ def default_out(image: Path, batch: bool) -> Path:
 
 
 def predict(run_dir, image, mask=None, out=None, *, size_m=None, threshold=None, fill=None,
-            n_points=DEFAULT_POINTS, device="auto", preview=True, log=None):
-    """Predict for an image or a folder of images; returns [(out dir, pose)].
+            n_points=DEFAULT_POINTS, device="auto", preview=True, progress=False, log=None):
+    """Predict for an image or a folder of images; returns ([(out dir,
+    pose)], [(image, reason)] of the images that could not be predicted).
 
-    Every input is read and checked first (:class:`PredictError` before
-    anything is written); a folder's outputs go to ``out/<image stem>/``.
+    One image: any problem is a :class:`PredictError` before anything is
+    written.  A folder: each image that cannot be read or has no usable mask
+    (none, empty, another size, unreadable) is listed with its reason while
+    the others complete; their outputs go to ``out/<image stem>/``.  The
+    arguments themselves (the run, the folders, the options) are checked
+    before any image is.  mask: a path, a folder of masks, ``"auto"`` or None.
     """
     log = log or (lambda msg: None)
     if size_m is not None and not (size_m > 0 and math.isfinite(size_m)):
@@ -450,7 +576,6 @@ def predict(run_dir, image, mask=None, out=None, *, size_m=None, threshold=None,
     batch = Path(image).is_dir()
     pairs = collect_inputs(image, mask)
     predictor = load_predictor(run, device, threshold, fill)
-    prepared = [load_input(img, m, predictor) for img, m in pairs]
     out = Path(out) if out is not None else default_out(Path(image), batch)
     stems = [p.name[: -len(p.suffix)] for p, _ in pairs]
     if batch and len(set(stems)) != len(stems):
@@ -460,13 +585,20 @@ def predict(run_dir, image, mask=None, out=None, *, size_m=None, threshold=None,
     for d in dirs:
         if d.exists() and not d.is_dir():
             raise PredictError(f"{d}: exists and is not a directory")
-    results = []
-    for item in prepared:  # one at a time: masks are optional per image
-        net, net_mask = item[0], item[1]
-        results += run_network(predictor, net[None],
-                               None if net_mask is None else net_mask[None])
-    done = []
-    for (net, _, orig, info), res, d in zip(prepared, results, dirs):
+    done, failed = [], []
+    bar = tqdm(total=len(pairs), desc="s3d-predict", unit="image",
+               disable=not (progress and batch), leave=False)
+    for (img, m), d in zip(pairs, dirs):
+        try:
+            net, net_mask, orig, info = load_input(img, m, predictor)
+        except PredictError as e:
+            if not batch:
+                raise
+            failed.append((img, str(e)))
+            bar.update(1)
+            continue
+        # One at a time: masks are optional per image.
+        res = run_network(predictor, net[None], None if net_mask is None else net_mask[None])[0]
         files, pose = outputs_of(res, predictor, net, orig, info, size_m, n_points,
                                  preview=preview)
         _write_dir(d, files)
@@ -474,4 +606,6 @@ def predict(run_dir, image, mask=None, out=None, *, size_m=None, threshold=None,
             log(f"s3d-predict: warning: {info['image']}: no voxel reaches the threshold "
                 f"{predictor.threshold:g}; the meshes and points are empty")
         done.append((d, pose))
-    return done
+        bar.update(1)
+    bar.close()
+    return done, failed

@@ -101,7 +101,7 @@ def photo_tree(tmp_path_factory):
 def photo_dataset(photo_tree, tmp_path_factory):
     images, masks, boxes = photo_tree
     out = tmp_path_factory.mktemp("out")
-    proc = s3d_data("images", images, "--masks", masks, "--category", "mug", "--out", out,
+    proc = s3d_data("images", images, "--mask", masks, "--category", "mug", "--out", out,
                     "--quiet")
     return out / "mug", proc, boxes
 
@@ -198,7 +198,7 @@ def test_missing_or_empty_input_writes_nothing(tmp_path, photo_tree):
                     "--out", out)
     assert proc.returncode == 2 and "no images" in proc.stderr
     proc = s3d_data("images", images, "--category", "mug", "--out", out)
-    assert proc.returncode == 2 and "--masks" in proc.stderr
+    assert proc.returncode == 2 and "--mask" in proc.stderr
     # nothing usable: every photo rejected -> exit 2, the reasons shown, nothing written
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "x.jpg").write_bytes(b"junk")

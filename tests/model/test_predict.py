@@ -133,8 +133,7 @@ def test_batch_mode_over_a_folder(smoke_run, views, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["unreadable", "mask_size", "empty_mask", "foreign_ckpt",
-                                  "missing_run", "no_mask_photo", "missing_image",
-                                  "bad_in_batch"])
+                                  "missing_run", "no_mask_photo", "missing_image"])
 def test_bad_input_gets_one_line_and_writes_nothing(case, smoke_run, views, tmp_path):
     img = tmp_path / "view.png"
     Image.fromarray(views[0]["rgb"]).save(img)
@@ -159,14 +158,8 @@ def test_bad_input_gets_one_line_and_writes_nothing(case, smoke_run, views, tmp_
     elif case == "no_mask_photo":
         Image.fromarray(np.zeros((40, 60, 3), np.uint8)).save(img)
         expect = "needs --mask"
-    elif case == "missing_image":
+    else:
         img, expect = tmp_path / "nothing.png", "no such image file"
-    else:  # one bad image in a folder: nothing is written for the good ones either
-        folder = tmp_path / "imgs"
-        folder.mkdir()
-        Image.fromarray(views[0]["rgb"]).save(folder / "good.png")
-        (folder / "bad.png").write_bytes(b"junk")
-        img, expect = folder, "bad.png: cannot read the image"
     out = tmp_path / "out"
     code, text = _cli(run, img, "--out", out, "--device", "cpu", *extra)
     assert code == 2, text
@@ -174,6 +167,80 @@ def test_bad_input_gets_one_line_and_writes_nothing(case, smoke_run, views, tmp_
     assert len(text.strip().splitlines()) == 1, text
     assert not out.exists()
     assert not list(tmp_path.glob(".*tmp*"))
+
+
+def test_a_folder_reports_every_bad_pair_and_completes_the_rest(smoke_run, views, tmp_path):
+    photos, masks = tmp_path / "photos", tmp_path / "masks"
+    photos.mkdir()
+    masks.mkdir()
+    for name in ("good1", "good2", "nomask", "empty", "small", "junkmask"):
+        _photo(views[0], photos, name)
+        (photos / f"{name}.mask.png").rename(masks / f"{name}.png")
+    (masks / "nomask.png").unlink()
+    Image.fromarray(np.zeros((300, 400), np.uint8)).save(masks / "empty.png")
+    Image.fromarray(np.full((30, 40), 255, np.uint8)).save(masks / "small.png")
+    (masks / "junkmask.png").write_bytes(b"junk")
+    (photos / "unreadable.jpg").write_bytes(b"junk")
+    out = tmp_path / "out"
+    code, text = _cli(smoke_run, photos, "--mask", masks, "--out", out, "--device", "cpu",
+                      "--no-preview", "--points", 64)
+    assert code == 1, text
+    assert "Traceback" not in text
+    assert sorted(p.name for p in out.iterdir()) == ["good1", "good2"]
+    for name, why in [("nomask", "no mask in"), ("empty", "the mask is empty"),
+                      ("small", "must be the same size"), ("junkmask", "cannot read the mask"),
+                      ("unreadable", "cannot read the image")]:
+        assert any(name in line and why in line for line in text.splitlines()), (name, text)
+    assert "2 of 7 images predicted; 5 could not be" in text
+
+
+def _on_plain_background(view, colour=(40, 120, 200), noise=0.0, seed=0):
+    """The view's object on a plain coloured 200x300 photo, and its true mask."""
+    rng = np.random.default_rng(seed)
+    big = np.empty((200, 300, 3), np.float32)
+    big[:] = colour
+    big += rng.normal(0.0, noise, big.shape)
+    m = np.asarray(Image.fromarray(np.rint(view["mask"] * 255).astype(np.uint8))
+                   .resize((128, 128), Image.BILINEAR)) / 255.0
+    up = np.asarray(Image.fromarray(view["rgb"]).resize((128, 128), Image.BICUBIC))
+    sl = (slice(40, 168), slice(100, 228))
+    big[sl] = big[sl] * (1 - m[..., None]) + up * m[..., None]
+    mask = np.zeros((200, 300), np.float32)
+    mask[sl] = m
+    return np.clip(np.rint(big), 0, 255).astype(np.uint8), mask
+
+
+def test_auto_mask_finds_an_object_on_a_plain_background_and_refuses_a_busy_one(views):
+    from s3d_model.predict import auto_mask
+    rgb, truth = _on_plain_background(views[0], noise=2.0)
+    m = auto_mask(rgb)
+    t = truth > 0.5
+    assert (m > 0.5).sum() > 0
+    assert np.logical_and(m > 0.5, t).sum() / np.logical_or(m > 0.5, t).sum() > 0.85
+    busy, _ = _on_plain_background(views[0], noise=40.0)
+    with pytest.raises(PredictError, match="not a plain background"):
+        auto_mask(busy)
+    with pytest.raises(PredictError, match="stands out"):
+        auto_mask(np.full((50, 60, 3), 128, np.uint8))
+
+
+def test_the_python_api_gives_what_the_command_writes(smoke_run, views, tmp_path):
+    from s3d_model import load_predictor
+    rgb, _ = _on_plain_background(views[0])
+    Image.fromarray(rgb).save(tmp_path / "photo.png")
+    out = tmp_path / "out"
+    code, text = _cli(smoke_run, tmp_path / "photo.png", "--mask", "auto", "--out", out,
+                      "--device", "cpu", "--no-preview", "--points", 64)
+    assert code == 0, text
+    pose = json.loads((out / "pose.json").read_text())
+    assert pose["input"]["mask"].startswith("auto")
+    p = load_predictor(smoke_run, device="cpu")
+    res = p.predict(rgb, "auto", n_points=64)
+    assert np.array_equal(res["occupancy"], np.load(out / "voxels.npy"))
+    assert res["pose"]["azimuth_deg"] == pose["azimuth_deg"]
+    assert res["points"].shape == (64, 3) and res["network_input"].shape == (64, 64, 3)
+    with pytest.raises(PredictError, match="uint8"):
+        p.predict(rgb.astype(np.float32))
 
 
 def test_a_failed_write_leaves_no_partial_directory(smoke_run, views, tmp_path, monkeypatch):
