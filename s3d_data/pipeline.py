@@ -102,6 +102,14 @@ class RenderedModel:
     """rgb (V, H, W, 3) uint8, mask (V, H, W) float32 (8-bit steps), depth (V, H, W) float32."""
 
 
+def _record_failure(res: ModelResult, e: Exception, path):
+    """A model that could not be made: its reason and file on ``res``."""
+    if isinstance(e, meshes.MeshError):
+        res.error, res.file = e.reason, e.file or path
+    else:  # trimesh's and numpy's errors on broken input
+        res.error, res.file = f"{type(e).__name__}: {e}", path
+
+
 def render_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> RenderedModel:
     """The half of :func:`process_model` that needs the GL context: load,
     normalise and render the views."""
@@ -113,11 +121,8 @@ def render_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> 
         res.repair, res.warnings = info.get("repair"), list(info.get("warnings", []))
         res.frame = info.get("frame")
         out.mesh, out.scale, out.translation = normalize(mesh)
-    except meshes.MeshError as e:
-        res.error, res.file = e.reason, e.file or ref.path
-        return out
-    except (ValueError, IndexError) as e:
-        res.error, res.file = f"{type(e).__name__}: {e}", ref.path
+    except (meshes.MeshError, ValueError, IndexError) as e:
+        _record_failure(res, e, ref.path)
         return out
     # The loader times its repair step; load is the rest.
     res.times["repair"] = float(info.pop("repair_seconds", 0.0))
@@ -150,11 +155,8 @@ def finish_model(model: RenderedModel) -> ModelResult:
             raise meshes.MeshError("voxelises to an empty grid")
         # ShapeNet's own solid voxels, where shipped: how well ours agree.
         res.binvox = binvox.agreement_for(spec, model.info, model.scale, model.translation, vox)
-    except meshes.MeshError as e:
-        res.error, res.file = e.reason, e.file or ref.path
-        return res
-    except (ValueError, IndexError) as e:
-        res.error, res.file = f"{type(e).__name__}: {e}", ref.path
+    except (meshes.MeshError, ValueError, IndexError) as e:
+        _record_failure(res, e, ref.path)
         return res
     res.times["voxelize"] = time.perf_counter() - t
 
