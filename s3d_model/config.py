@@ -315,8 +315,8 @@ PRESETS: dict[str, dict] = {
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
                  "val_views_per_instance": 1, "val_models": 4},
     },
-    # The default recipe, on 2 CPU cores (1 thread per run: about 45 min for 600
-    # procedural mugs).  The shape is the mean shape plus 32 modes of the train
+    # The default recipe, on 2 CPU cores (one thread per run, two runs at once:
+    # 37 min for 600 procedural mugs, 57 min for chairs on a busier machine).  The shape is the mean shape plus 32 modes of the train
     # split's voxels (a PCA basis) with a unit-Gaussian prior on their
     # coefficients, in place of the paper's per-voxel residual: evidence and the
     # runs behind every value in docs/TRAINING.md.

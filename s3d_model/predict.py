@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from PIL import Image, UnidentifiedImageError
+from scipy import ndimage
 from tqdm import tqdm
 
 from s3d_data.files import atomic_write_bytes, png_bytes, staged_dir
@@ -258,8 +259,6 @@ def auto_mask(rgb) -> np.ndarray:
     :class:`PredictError` where the border is not plain (d90 >
     ``AUTO_PLAIN_MAX``) or nothing stands out from it.
     """
-    from scipy import ndimage
-
     x = np.asarray(rgb, dtype=np.float32) / 255.0
     H, W = x.shape[:2]
     b = max(1, int(round(AUTO_BORDER * min(H, W))))

@@ -286,22 +286,11 @@ def _fmt(x, digits):
     return "—" if x is None else f"{x:.{digits}f}"
 
 
-def results_markdown(reports, times=None, machine_line=None) -> str:
-    """The results tables: shape IoU (Table 1) and viewpoint (Table 2),
-    methods as rows and categories as columns, the paper's numbers beside
-    ours; then what produced each run."""
-    times = times or {}
-    by = {_key(r): r for r in reports}
-    cats = sorted({c for c, _ in by}, key=lambda c: (list(PAPER_POSE).index(c)
-                                                     if c in PAPER_POSE else 99, c))
-    order = [m for m in METHODS if any((c, m) in by for c in cats)]
-    order += sorted({m for _, m in by} - set(order))
-    label = {m: METHODS[m].label if m in METHODS else m for m in order}
-
+def _shape_lines(by, cats, order, label, first):
+    """Tables 1 and 1c of :func:`results_markdown`."""
     lines = ["### Table 1: 3D shape, mean voxel IoU ↑ (test split, threshold chosen on val)", ""]
     lines.append("| Method | " + " | ".join(cats) + " |")
     lines.append("|---" * (len(cats) + 1) + "|")
-    first = {c: next(by[(c, m)] for m in order if (c, m) in by) for c in cats}
     lines.append("| Mean shape | " + " | ".join(_fmt(first[c]["meanshape_iou"], 3)
                                                   for c in cats) + " |")
     lines.append("| Single-view visual hull (mean shape carved by the mask, true camera; "
@@ -322,6 +311,12 @@ def results_markdown(reports, times=None, machine_line=None) -> str:
         cells = [_fmt(by[(c, m)].get("spread_iou"), 3) if (c, m) in by else "—" for c in cats]
         lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
     lines.append("")
+    return lines
+
+
+def _pose_lines(by, cats, order, label, first):
+    """Table 2 of :func:`results_markdown`, with the symmetry-aware column."""
+    lines = []
     lines.append("### Table 2: viewpoint, median geodesic error (°) ↓ / Acc π/6 ↑ (test "
                  "split): the paper's metric, the symmetry-aware one (smallest error over "
                  "the rotations and mirror that map the object onto itself), the paper's "
@@ -351,6 +346,23 @@ def results_markdown(reports, times=None, machine_line=None) -> str:
         lines += ["", "Test views whose object has a symmetry besides the identity: "
                   + ", ".join(shares) + "."]
     lines.append("")
+    return lines
+
+
+def results_markdown(reports, times=None, machine_line=None) -> str:
+    """The results tables: shape IoU (Table 1) and viewpoint (Table 2),
+    methods as rows and categories as columns, the paper's numbers beside
+    ours; then what produced each run."""
+    times = times or {}
+    by = {_key(r): r for r in reports}
+    cats = sorted({c for c, _ in by}, key=lambda c: (list(PAPER_POSE).index(c)
+                                                     if c in PAPER_POSE else 99, c))
+    order = [m for m in METHODS if any((c, m) in by for c in cats)]
+    order += sorted({m for _, m in by} - set(order))
+    label = {m: METHODS[m].label if m in METHODS else m for m in order}
+
+    first = {c: next(by[(c, m)] for m in order if (c, m) in by) for c in cats}
+    lines = _shape_lines(by, cats, order, label, first) + _pose_lines(by, cats, order, label, first)
     lines.append("### Runs")
     lines.append("")
     if machine_line:
