@@ -13,7 +13,13 @@ from s3d_model.network import CHOICES, decoder_resolution
 
 
 def build_model(cfg, meanshape, elevation_range=(0.0, 40.0), image_size=64):
-    return network.build_model(cfg, meanshape, elevation_range, image_size)
+    """The network of ``cfg``; with ``[model] basis_size`` > 0 a seeded random
+    basis stands in for the train split's modes."""
+    cfg_model = getattr(cfg, "model", cfg)
+    k, n = cfg_model.basis_size, meanshape.shape[0]
+    basis = (np.random.default_rng(0).normal(0.0, 0.1, (k, n, n, n)).astype(np.float32)
+             if k else None)
+    return network.build_model(cfg, meanshape, elevation_range, image_size, basis=basis)
 
 
 def _meanshape(n=32):
