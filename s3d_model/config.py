@@ -316,7 +316,7 @@ PRESETS: dict[str, dict] = {
                  "val_views_per_instance": 1, "val_models": 4},
     },
     # The default recipe, on 2 CPU cores (one thread per run, two runs at once:
-    # 37 min for 600 procedural mugs, 57 min for chairs on a busier machine).  The shape is the mean shape plus 32 modes of the train
+    # 37 to 57 min for 600 procedural models, as busy as the machine was).  The shape is the mean shape plus 32 modes of the train
     # split's voxels (a PCA basis) with a unit-Gaussian prior on their
     # coefficients, in place of the paper's per-voxel residual: evidence and the
     # runs behind every value in docs/TRAINING.md.
