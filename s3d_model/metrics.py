@@ -39,7 +39,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
-from s3d_data.cameras import rotation_from_angles
+from s3d_data.cameras import project_points, rotation_from_angles
 from s3d_data.meanshape import occupancy_surface
 
 DEFAULT_THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(1, 20))
@@ -337,11 +337,10 @@ def visual_hull(meanshape, masks, K, R, t) -> np.ndarray:
     H, W = masks.shape[-2:]
     out = np.empty((len(masks),) + ms.shape, dtype=np.float32)
     for i in range(len(masks)):
-        cam = pts @ np.asarray(R[i], np.float64).T + np.asarray(t[i], np.float64)
-        hom = cam @ np.asarray(K[i], np.float64).T
-        u = np.floor(hom[:, 0] / hom[:, 2]).astype(np.int64)
-        v = np.floor(hom[:, 1] / hom[:, 2]).astype(np.int64)
-        seen = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (cam[:, 2] > 0)
+        uv, z = project_points(pts, np.asarray(K[i], np.float64), np.asarray(R[i], np.float64),
+                               np.asarray(t[i], np.float64))
+        u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        seen = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (z > 0)
         keep = np.zeros(len(pts), dtype=bool)
         keep[seen] = masks[i][v[seen], u[seen]] >= 0.5
         out[i] = np.where(keep.reshape(ms.shape), ms, 0.0)
