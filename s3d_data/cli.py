@@ -16,6 +16,7 @@ import click
 
 from . import procedural as catalogue
 from . import shards
+from .crop import DEFAULT_MARGIN, margin_of_fill
 from .dataset import merge_parts, parse_part, render_dataset
 from .files import atomic_write_bytes
 from .images import ImageSourceError, build_images
@@ -240,8 +241,13 @@ def doctor():
 @click.option("--category", required=True, help="Category name; the dataset goes to OUT/<category>/.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("data"),
               show_default=True, help="Parent folder; the dataset goes to OUT/<category>/.")
-@click.option("--margin", type=click.FloatRange(0.0, 10.0), default=0.35, show_default=True,
-              help="Crop margin on each side, as a fraction of the mask's bounding box's longer side.")
+@click.option("--margin", type=click.FloatRange(0.0, 10.0), default=None,
+              help="Crop margin on each side, as a fraction of the mask's bounding box's longer "
+                   "side.  [default: 0.35]")
+@click.option("--fill", type=click.FloatRange(0.05, 1.0), default=None,
+              help="Or: the share of the crop's side the mask's box fills (1 / (1 + 2 margin)); "
+                   "to frame photos as s3d-predict frames them for a run, give the fill it "
+                   "reports in pose.json (input.fill).")
 @click.option("--size", type=click.IntRange(8, 1024), default=64, show_default=True,
               help="Output images are SIZE x SIZE pixels.")
 @click.option("--pix3d", "pix3d", type=click.Path(dir_okay=False, path_type=Path),
@@ -249,11 +255,12 @@ def doctor():
 @click.option("--overwrite", is_flag=True, help="Replace a rendered dataset (or unfinished render) there.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_clean_errors
-def images(images_dir, masks, category, out, margin, size, pix3d, overwrite, quiet):
+def images(images_dir, masks, category, out, margin, fill, size, pix3d, overwrite, quiet):
     """Photos with object masks (or Pix3D) -> an image-only dataset for fine-tuning.
 
-    Each object is cropped to its mask's bounding box plus --margin (square,
-    centred, white outside the photo) and rescaled to --size; its camera.json
+    Each object is composited onto white by its mask, cropped to its mask's
+    bounding box plus --margin (square, centred, white outside the photo; the
+    crop s3d-predict makes) and rescaled to --size; its camera.json
     holds K only, the network's fixed intrinsics.  With --pix3d, the paper's
     filter applies (no truncated or occluded objects, in-plane rotation at most
     10 deg) and, where a model file is present, its voxels and the annotated pose
@@ -264,6 +271,10 @@ def images(images_dir, masks, category, out, margin, size, pix3d, overwrite, qui
         raise SpecError("--mask is not used with --pix3d (Pix3D names each mask)")
     if pix3d is None and masks is None:
         raise SpecError("give --mask MASKS_DIR (or --pix3d pix3d.json)")
+    if margin is not None and fill is not None:
+        raise SpecError("give --margin or --fill, not both (fill = 1 / (1 + 2 margin))")
+    margin = margin_of_fill(fill) if fill is not None else (
+        DEFAULT_MARGIN if margin is None else margin)
     try:
         summary = build_images(images_dir, out, category, masks_dir=masks, pix3d=pix3d,
                                margin=margin, size=size, overwrite=overwrite, progress=not quiet)

@@ -11,9 +11,10 @@ Two kinds of input:
   is present, the sample also gets the model's voxels and the annotated pose.
 
 Every object becomes one sample with one view (``00``) in the shard format
-of rendered datasets.  A photo-and-mask sample is cropped to its mask's
-bounding box plus a margin (square, centred, white outside the photo) and
-rescaled, which cancels the translation; its ``camera.json`` holds ``K``
+of rendered datasets.  A photo-and-mask sample is composited onto white by
+its mask, cropped to its mask's bounding box plus a margin (square, centred,
+white outside the photo) and rescaled: :func:`s3d_data.crop.crop_object`,
+the crop ``s3d-predict`` makes, which cancels the translation; its ``camera.json`` holds ``K``
 only, the fixed intrinsics the network projects with.  A Pix3D sample with
 its model is instead framed from the pose (the photo re-projected through a
 virtual camera that looks at the object's centre and sees it at the network's
@@ -42,6 +43,8 @@ from tqdm import tqdm
 
 from . import cameras, meshes, shards
 from .agreement import agreement, voxel_silhouette
+from .crop import (BACKGROUND, DEFAULT_MARGIN, SUPERSAMPLE, composite, crop_object, fill_of_margin,
+                   mask_bbox, warp)
 from .dataset import PARTIAL, chunk_slots, finalize, write_slot
 from .frame import normalize
 from .pipeline import Sample, split_of
@@ -54,10 +57,6 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 MASK_EXTENSIONS = (".png", ".bmp", ".tif", ".tiff", ".webp", ".jpg", ".jpeg")
 """A photo's mask is ``MASKS_DIR/<same relative path>.png``, else the first
 of these extensions that exists."""
-SUPERSAMPLE = 4
-"""Samples per output pixel side, as the renders' default ``supersample``."""
-BACKGROUND = (255, 255, 255)
-"""Colour outside the photo (the renders' white background)."""
 MAX_INPLANE_DEG = 10.0
 """Pix3D filter: annotations with a larger in-plane rotation are dropped."""
 PIX3D_SENSOR_MM = 32.0
@@ -155,18 +154,6 @@ def mask_array(img) -> np.ndarray:
     return a / 255.0
 
 
-def mask_bbox(mask: np.ndarray):
-    """Bounding box (u0, v0, u1, v1) in continuous pixel coordinates of the
-    pixels with mask >= 0.5 (pixel (v, u) covers [u, u+1) x [v, v+1)); None
-    for an empty mask."""
-    on = mask >= 0.5
-    rows = np.flatnonzero(on.any(axis=1))
-    if not len(rows):
-        return None
-    cols = np.flatnonzero(on.any(axis=0))
-    return (int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1)
-
-
 def read_pair(photo_path: Path, mask_path: Path, photo_rel: str, mask_rel: str):
     """(RGB PIL image, (H, W) float32 mask) of a photo and its mask; BadInput
     if either is unreadable, the sizes differ or the mask is empty.
@@ -193,99 +180,6 @@ def read_pair(photo_path: Path, mask_path: Path, photo_rel: str, mask_rel: str):
     if mask_bbox(mask) is None:
         raise BadInput("empty mask (no pixel is at least half covered)", mask_rel)
     return rgb, mask
-
-
-# ---------------------------------------------------------------- crops and warps
-
-def crop_transform(bbox, margin: float, size: int) -> np.ndarray:
-    """3x3 map from output pixel coordinates to photo pixel coordinates of the
-    square crop centred on ``bbox`` (u0, v0, u1, v1) whose side is
-    ``(1 + 2 margin) * max(width, height)``, rescaled to ``size`` pixels."""
-    u0, v0, u1, v1 = bbox
-    side = (1.0 + 2.0 * margin) * max(u1 - u0, v1 - v0)
-    s = side / size
-    cu, cv = (u0 + u1) / 2.0, (v0 + v1) / 2.0
-    return np.array([[s, 0.0, cu - side / 2.0], [0.0, s, cv - side / 2.0], [0.0, 0.0, 1.0]])
-
-
-def _sample_points(H, size, supersample):
-    n = size * supersample
-    g = (np.arange(n) + 0.5) / supersample
-    qu, qv = np.meshgrid(g, g)  # [row, column]: qu is the column (u) coordinate
-    q = np.stack([qu.ravel(), qv.ravel(), np.ones(n * n)])
-    p = np.asarray(H, dtype=np.float64) @ q
-    w = p[2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x, y = p[0] / w, p[1] / w
-    return x, y, w > 0
-
-
-def _local_scale(H, size, supersample):
-    """Photo pixels per output sample near the output's centre."""
-    c = size / 2.0
-    d = 1.0 / supersample
-    pts = np.array([[c, c, 1.0], [c + d, c, 1.0], [c, c + d, 1.0]]).T
-    p = np.asarray(H, dtype=np.float64) @ pts
-    p = p[:2] / p[2]
-    J = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]], axis=1)
-    return math.sqrt(abs(np.linalg.det(J)))
-
-
-def _bilinear(arr, x, y):
-    """Bilinear samples of arr (h, w, c) at continuous pixel coordinates x, y
-    (pixel centres at integer + 0.5), edges clamped."""
-    h, w = arr.shape[:2]
-    fx = np.clip(x - 0.5, 0, w - 1)
-    fy = np.clip(y - 0.5, 0, h - 1)
-    x0 = np.floor(fx).astype(np.int64)
-    y0 = np.floor(fy).astype(np.int64)
-    x1 = np.minimum(x0 + 1, w - 1)
-    y1 = np.minimum(y0 + 1, h - 1)
-    ax = (fx - x0)[:, None]
-    ay = (fy - y0)[:, None]
-    return ((arr[y0, x0] * (1 - ax) + arr[y0, x1] * ax) * (1 - ay)
-            + (arr[y1, x0] * (1 - ax) + arr[y1, x1] * ax) * ay)
-
-
-def warp(rgb, mask, H, size: int = 64, supersample: int = SUPERSAMPLE):
-    """Resample a photo and its mask through ``H`` (output pixel coordinates
-    -> photo pixel coordinates, 3x3, projective).
-
-    rgb: RGB PIL image (W x H); mask: (H, W) float32 in [0, 1].
-    Each output pixel is the mean of ``supersample**2`` bilinear samples at
-    sub-pixel centres; the photo is first box-reduced by the integer factor
-    that brings it near one photo pixel per sample (no aliasing from large
-    photos).  Outside the photo: white, mask 0.
-    Returns rgb (size, size, 3) uint8 and mask (size, size) float32.
-    """
-    W, Hh = rgb.size
-    x, y, front = _sample_points(H, size, supersample)
-    inside = front & (x >= 0) & (x < W) & (y >= 0) & (y < Hh)
-    n = size * supersample
-    out = np.empty((n * n, 4), dtype=np.float32)
-    out[:, :3] = BACKGROUND
-    out[:, 3] = 0.0
-    if inside.any():
-        k = max(1, int(_local_scale(H, size, supersample)))
-        xs, ys = x[inside], y[inside]
-        left = max(0, int(math.floor(xs.min())) - 2 * k)
-        top = max(0, int(math.floor(ys.min())) - 2 * k)
-        right = min(W, int(math.ceil(xs.max())) + 2 * k)
-        bottom = min(Hh, int(math.ceil(ys.max())) + 2 * k)
-        box = (left, top, right, bottom)
-        m8 = Image.fromarray(np.rint(np.clip(mask, 0, 1) * 255).astype(np.uint8))
-        part_rgb, part_m = rgb.crop(box), m8.crop(box)
-        if k > 1:
-            part_rgb, part_m = part_rgb.reduce(k), part_m.reduce(k)
-        arr = np.concatenate([np.asarray(part_rgb, dtype=np.float32),
-                              np.asarray(part_m, dtype=np.float32)[..., None] / 255.0], axis=2)
-        out[inside] = _bilinear(arr, (xs - left) / k, (ys - top) / k)
-    blocks = out.reshape(size, supersample, size, supersample, 4).mean(axis=(1, 3))
-    rgb_out = np.clip(np.rint(blocks[..., :3]), 0, 255).astype(np.uint8)
-    mask_out = np.clip(blocks[..., 3], 0.0, 1.0).astype(np.float32)
-    # Store what the file holds: the 8-bit mask.
-    mask_out = (np.rint(mask_out * 255) / 255).astype(np.float32)
-    return rgb_out, mask_out
 
 
 # ---------------------------------------------------------------- Pix3D geometry
@@ -600,27 +494,23 @@ class SampleResult(Sample):
     """(N, N, N) bool of a Pix3D sample with its model, else None."""
 
 
-def _photo_sample(item, split, category, size, margin):
-    """Read a photo and its mask; (photo, mask, bbox crop map, meta, manifest info)."""
+def _photo_sample(item, split, category):
+    """Read a photo and its mask; (photo, mask, meta, manifest info)."""
     if item.mask is None:
         raise BadInput(f"no mask (looked for {item.mask_shown})", item.photo_shown)
     rgb_img, mask_full = read_pair(item.photo, item.mask, item.photo_shown, item.mask_shown)
     bbox = mask_bbox(mask_full)
-    H = crop_transform(bbox, margin, size)
     W, Hh = rgb_img.size
     touches = bbox[0] == 0 or bbox[1] == 0 or bbox[2] == W or bbox[3] == Hh
-    crop = {"rule": "mask bbox + margin", "margin": margin, "bbox": list(bbox),
-            "side": float(H[0, 0] * size), "origin": [float(H[0, 2]), float(H[1, 2])],
-            "H": H.tolist()}
     meta = {"model_id": item.key, "category": category, "split": split,
             "source": "pix3d" if item.ann is not None else "photo",
             "image": item.photo_rel, "mask": item.mask_rel, "photo_size": [W, Hh],
-            "crop": crop, "n_views": 1, "image_size": size}
+            "n_views": 1}
     info = {"image": item.photo_rel, "mask": item.mask_rel, "voxels": False, "pose": False}
     if touches:
         info["mask_touches_border"] = True
         meta["mask_touches_border"] = True
-    return rgb_img, mask_full, H, meta, info
+    return rgb_img, mask_full, meta, info
 
 
 def make_sample(item: Item, category: str, size: int, margin: float, splits, net,
@@ -636,7 +526,8 @@ def make_sample(item: Item, category: str, size: int, margin: float, splits, net
 
 
 def _sample(item, split, category, size, margin, net, models):
-    rgb_img, mask_full, H, meta, info = _photo_sample(item, split, category, size, margin)
+    rgb_img, mask_full, meta, info = _photo_sample(item, split, category)
+    meta["image_size"] = size
     view = {"K": net["K"]}
     voxels = None
     if item.ann is not None:
@@ -656,7 +547,7 @@ def _sample(item, split, category, size, margin, net, models):
         else:
             voxels = _posed(item, loaded, meta, info, view, rgb_img, mask_full, size, net)
     if voxels is None:
-        view["rgb"], view["mask"] = warp(rgb_img, mask_full, H, size)
+        view["rgb"], view["mask"], meta["crop"] = crop_object(rgb_img, mask_full, size, margin)
     files = shards.encode_sample(item.key, voxels, [view], meta)
     return files, info, voxels
 
@@ -680,7 +571,7 @@ def _posed(item, loaded, meta, info, view, rgb_img, mask_full, size, net):
         raise BadInput("the annotated camera lies inside the object's bounding sphere",
                        item.photo_shown)
     rect = rectify(K_full, R0, t0, size, net)
-    rgb, mask = warp(rgb_img, mask_full, rect["H"], size)
+    rgb, mask = warp(composite(rgb_img, mask_full), mask_full, rect["H"], size)
     R = rect["R"]
     az, el, roll = angles_from_rotation(R)
     t = np.array([0.0, 0.0, net["distance"]])
@@ -761,7 +652,9 @@ def _params(category, size, margin, source):
                    "K": net["K"].tolist(),
                    "note": "the network's camera (the default render spec's); K is every "
                            "sample's camera.json K"},
-        "crop": {"margin": margin, "supersample": SUPERSAMPLE},
+        "crop": {"margin": margin, "fill": fill_of_margin(margin), "supersample": SUPERSAMPLE,
+                 "background": "white behind the object (composited by its mask), as the "
+                               "renders' and s3d-predict's"},
         "voxels": d["voxels"],
         "splits": d["splits"],
         "shards": d["shards"],
@@ -862,7 +755,7 @@ def _write_shards(dataset_dir: Path, ok, per_shard: int) -> list:
 
 
 def build_images(images_dir, out_dir, category: str, masks_dir=None, pix3d=None,
-                 margin: float = 0.35, size: int = 64, overwrite: bool = False,
+                 margin: float = DEFAULT_MARGIN, size: int = 64, overwrite: bool = False,
                  progress: bool = True) -> ImagesSummary:
     """Build ``out_dir/<category>/`` from photos and masks, or from Pix3D.
 

@@ -5,11 +5,14 @@ photo of any size with a mask of the object (a separate image of the same
 size, the photo's alpha channel, or ``auto``: :func:`auto_mask`, for an
 object on a plain background).  A folder of photos (and one of masks) is
 predicted image by image: a bad pair is reported by name and the rest
-complete.  From Python: ``load_predictor(run).predict(rgb, mask)``.  With a mask the image is composited onto white (as
-the renders' background), cropped to a square around the mask's bounding box
-so that the object fills ``fill`` of the side (the paper's way of cancelling
-the translation of real images; ``fill`` defaults to how much of a rendered
-view the run's mean shape fills) and rescaled to the network's input.
+complete.  From Python: ``load_predictor(run).predict(rgb, mask)``.  With a
+mask the image goes through :func:`s3d_data.crop.crop_object`, the crop
+``s3d-data images`` makes for fine-tuning: composited onto white (the renders'
+background), cropped to a square around the mask's bounding box so that the
+object fills ``fill`` of the side (the paper's way of cancelling the
+translation of real images; ``fill`` defaults to how much of a rendered view
+the run's mean shape fills, :func:`expected_fill`) and resampled to the
+network's input.
 
 Output directory::
 
@@ -47,6 +50,7 @@ from PIL import Image, UnidentifiedImageError
 from scipy import ndimage
 from tqdm import tqdm
 
+from s3d_data.crop import crop_object, margin_of_fill
 from s3d_data.files import atomic_write_bytes, png_bytes, staged_dir
 
 from . import metrics as E
@@ -227,10 +231,7 @@ def read_mask(path, shape):
 
 
 def _resize(img, size):
-    if img.dtype != np.uint8:  # a mask in [0, 1]
-        im = Image.fromarray(img.astype(np.float32), mode="F")
-        method = Image.BOX if im.width >= size else Image.BILINEAR
-        return np.clip(np.asarray(im.resize((size, size), method)), 0.0, 1.0)
+    """A square uint8 image resized to size x size (box-filtered when shrinking)."""
     im = Image.fromarray(img)
     method = Image.BOX if im.width >= size else Image.BICUBIC
     return np.asarray(im.resize((size, size), method))
@@ -280,15 +281,16 @@ def auto_mask(rgb) -> np.ndarray:
     return ndimage.binary_fill_holes(part).astype(np.float32)
 
 
-def prepare_input(rgb, mask, size, fill=None, margin_color=255):
+def prepare_input(rgb, mask, size, fill=None):
     """(network input (size, size, 3) uint8, its mask (size, size) float32
     or None, how it was made (dict)).
 
     rgb (H, W, 3) uint8; mask (H, W) in [0, 1] or None.
     Without a mask the image must be square (a rendered view; resized if it
-    is not ``size``).  With one: background to white, square crop centred on
-    the mask's bounding box whose longest side becomes ``fill`` of the crop
-    (padded with white beyond the image), rescaled to ``size``.
+    is not ``size``).  With one: :func:`s3d_data.crop.crop_object`, the crop
+    ``s3d-data images`` makes (background to white, square crop centred on
+    the mask's bounding box, which fills ``fill`` of its side, white beyond
+    the image, resampled to ``size``).
     """
     H, W = rgb.shape[:2]
     if mask is None:
@@ -301,23 +303,10 @@ def prepare_input(rgb, mask, size, fill=None, margin_color=255):
         raise ValueError("prepare_input: a photo with a mask needs the crop's fill")
     if not 0.05 <= fill <= 1.0:
         raise PredictError(f"--fill {fill}: must be between 0.05 and 1")
-    m = mask.astype(np.float32)
-    comp = rgb.astype(np.float32) * m[..., None] + margin_color * (1.0 - m[..., None])
-    comp = np.clip(np.rint(comp), 0, 255).astype(np.uint8)
-    ys, xs = np.nonzero(m > 0.5)
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    side = max(int(math.ceil(max(y1 - y0, x1 - x0) / fill)), 2)
-    cy, cx = (y0 + y1) / 2.0, (x0 + x1) / 2.0
-    top, left = int(round(cy - side / 2.0)), int(round(cx - side / 2.0))
-    canvas = np.full((side, side, 3), margin_color, np.uint8)
-    sy0, sx0 = max(top, 0), max(left, 0)
-    sy1, sx1 = min(top + side, H), min(left + side, W)
-    canvas[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = comp[sy0:sy1, sx0:sx1]
-    mcanvas = np.zeros((side, side), np.float32)
-    mcanvas[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = m[sy0:sy1, sx0:sx1]
-    return _resize(canvas, size), _resize(mcanvas, size), {"mode": "cropped", "size": [W, H], "bbox_xyxy": [int(x0), int(y0), int(x1),
-                                                                    int(y1)],
-                 "crop_xywh": [left, top, side, side], "fill": float(fill)}
+    net, net_mask, crop = crop_object(rgb, mask.astype(np.float32), size, margin_of_fill(fill))
+    (u, v), side = crop["origin"], crop["side"]
+    return net, net_mask, {"mode": "cropped", "size": [W, H], "bbox_xyxy": crop["bbox"],
+                           "crop_xywh": [u, v, side, side], "fill": float(fill)}
 
 
 def _is_mask_name(p: Path):

@@ -18,7 +18,8 @@ from PIL import Image, ImageDraw
 from s3d_data import shards
 from s3d_data.agreement import agreement, voxel_silhouette
 from s3d_data.cameras import intrinsics
-from s3d_data.images import angles_from_rotation, build_images, crop_transform, mask_bbox, warp
+from s3d_data.crop import crop_transform, mask_bbox, warp
+from s3d_data.images import angles_from_rotation, build_images
 from s3d_data.pipeline import split_of
 from s3d_data.specs import SplitSpec
 

@@ -110,10 +110,32 @@ def test_the_crop_centres_and_scales_the_mask():
     assert ys.max() - ys.min() + 1 == pytest.approx(32, abs=1)   # 40 px -> half of 64
     assert (ys.min() + ys.max() + 1) / 2 == pytest.approx(32, abs=1)
     assert (xs.min() + xs.max() + 1) / 2 == pytest.approx(32, abs=1)
-    assert (net[net_mask < 0.01] == 255).all()       # background (and padding) white
+    assert (net[net_mask == 0] == 255).all()         # background (and padding) white
     assert info["crop_xywh"] == [120, -10, 80, 80]
     with pytest.raises(PredictError, match="needs --mask"):
         prepare_input(rgb, None, 64)
+
+
+def test_fine_tuning_images_are_framed_as_predict_frames_them(tmp_path):
+    # One crop for both commands: the image-only dataset's view of a photo is
+    # the network input s3d-predict makes of it, at the same fill.
+    from s3d_data import build_images, iter_views
+    from s3d_data.crop import margin_of_fill
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)   # a busy background
+    mask = np.zeros((120, 160), np.float32)
+    mask[30:90, 100:130] = 1.0
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "masks").mkdir()
+    Image.fromarray(rgb).save(tmp_path / "photos" / "a.png")
+    Image.fromarray((mask * 255).astype(np.uint8)).save(tmp_path / "masks" / "a.png")
+    build_images(tmp_path / "photos", tmp_path / "out", "mug", masks_dir=tmp_path / "masks",
+                 margin=margin_of_fill(0.55), progress=False)
+    (view,) = list(iter_views(tmp_path / "out" / "mug"))
+    net, net_mask, info = prepare_input(rgb, mask, 64, fill=0.55)
+    assert np.array_equal(view["rgb"], net)
+    assert np.array_equal(view["mask"], net_mask)
+    assert (view["rgb"][view["mask"] == 0] == 255).all()       # the background is gone
 
 
 def test_batch_mode_over_a_folder(smoke_run, views, tmp_path):
