@@ -139,6 +139,22 @@ def test_photos_become_cropped_image_only_samples(photo_dataset):
     assert (v["rgb"][:, -3:] == 255).all() and (v["mask"][:, -3:] == 0).all()
 
 
+def test_fill_sets_the_crop_and_excludes_margin(photo_tree, tmp_path):
+    images, masks, _ = photo_tree
+    both = s3d_data("images", images, "--mask", masks, "--category", "mug", "--out", tmp_path,
+                    "--margin", "0.3", "--fill", "0.5", "--quiet")
+    assert both.returncode == 2 and "not both" in both.stderr and not (tmp_path / "mug").exists()
+    proc = s3d_data("images", images, "--mask", masks, "--category", "mug", "--out", tmp_path,
+                    "--fill", "0.5", "--quiet")
+    assert proc.returncode == 1, proc.stderr
+    views = list(shards.iter_views(tmp_path / "mug"))
+    assert len(views) == 5
+    for v in views:
+        u0, v0, u1, v1 = mask_bbox(v["mask"])
+        assert abs(max(u1 - u0, v1 - v0) - 32) <= 1.5         # the box fills half the side
+        assert (v["rgb"][v["mask"] == 0] == 255).all()       # the photo's background is white
+
+
 def test_shard_members_and_manifest(photo_dataset, photo_tree, tmp_path):
     ds, proc, _ = photo_dataset
     m = shards.read_manifest(ds)
