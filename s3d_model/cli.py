@@ -159,13 +159,16 @@ def train_main(data_dir, out, config, steps, resume, device, seed, init, quiet, 
               default=None, help="Fix the voxel threshold instead of choosing it on val.")
 @click.option("--points", "n_points", type=click.IntRange(16, 100_000), default=8192,
               show_default=True, help="Points per surface for the Hausdorff distance.")
+@click.option("--crop", is_flag=True,
+              help="Crop every view as s3d-predict crops a photo (by its mask, at the run's "
+                   "fill), to measure the network on inputs framed as photos reach it.")
 @_device
 @click.option("--no-pictures", is_flag=True, help="Skip the PNG pictures.")
 @_quiet_only_errors
 @click.version_option(package_name="s3d")
 @_clean_errors("s3d-eval", _eval_errors)
 def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, threshold, n_points,
-              device, no_pictures, quiet):
+              crop, device, no_pictures, quiet):
     """Evaluate trained runs (RUN_DIR of `s3d-train`) with the paper's protocol:
     voxel IoU at a threshold chosen on val, the mean-shape baseline, pose
     Med-Err and Acc pi/6, mean symmetric Hausdorff.  Writes report.json,
@@ -175,7 +178,7 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
     reports = evaluate(list(run_dirs), list(data), out, split=split, val_split=val_split,
                        views_per_instance=views, seed=seed, size_m=list(size_m) or None,
                        device=device, threshold=threshold, n_points=n_points,
-                       pictures=not no_pictures, log=log)
+                       pictures=not no_pictures, crop=crop, log=log)
     out_dir = out if out is not None else Path(run_dirs[0]) / "eval"
     for r in reports:
         mm = f", {r['hausdorff_mm']:.2f} mm" if r.get("hausdorff_mm") is not None else ""

@@ -44,13 +44,14 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from s3d_data.crop import crop_object, margin_of_fill
 from s3d_data.files import (DeviceError, atomic_write_npz, atomic_write_png, atomic_write_text,
                             resolve_device, staged_dir)
 
@@ -58,6 +59,7 @@ from . import metrics as E
 from . import viz
 from .data import DataError, ViewSet, batches, dataset_info, load_views, resolve_dataset_dir
 from .network import S3DNet
+from .projection import extrinsics, project_silhouette
 from .run import CHECKPOINT, RunError, RunRecord, load_run, run_dir_of, save_threshold
 
 REPORT_FORMAT = "s3d-eval-report/1"
@@ -124,6 +126,50 @@ def dataset_for_run(data_dir, category=None):
         return resolve_dataset_dir(data_dir)
     except DataError as e:
         raise EvalError(str(e)) from None
+
+
+EMPTY_FILL = 0.58
+"""The crop fill where the run's mean shape has no cell above the level
+(about what a rendered mug fills)."""
+
+
+def expected_fill(model, K, distance, level=0.3):
+    """How much of the image side the run's mean shape fills in a rendered
+    view: the median over 12 azimuths (elevation mid-range) of the longest
+    side of the silhouette's bounding box, over the image side."""
+    ms = (model.meanshape.detach().cpu().float() > level).float()
+    if not ms.any():
+        return EMPTY_FILL
+    lo, hi = (float(x) for x in model.elevation_range.cpu())
+    az = torch.arange(0.0, 360.0, 30.0)
+    R, t = extrinsics(az, torch.full_like(az, 0.5 * (lo + hi)), distance)
+    size = model.image_size
+    Kt = torch.as_tensor(K, dtype=torch.float32).expand(len(az), 3, 3)
+    with torch.no_grad():
+        sil = project_silhouette(ms.expand(len(az), -1, -1, -1), Kt, R.float(), t.float(), size,
+                                 2 * ms.shape[0]).numpy()
+    fr = []
+    for s in sil:
+        ys, xs = np.nonzero(s > 0.5)
+        if len(ys):
+            fr.append(max(ys.max() - ys.min() + 1, xs.max() - xs.min() + 1) / size)
+    return float(np.median(fr)) if fr else EMPTY_FILL
+
+
+def crop_views(views: ViewSet, fill: float) -> ViewSet:
+    """The views as photos reach the network: each image and mask through
+    :func:`s3d_data.crop.crop_object` at ``fill``, the crop ``s3d-predict``
+    and ``s3d-data images`` make.  rgb (M, H, W, 3) uint8 and mask (M, H, W)
+    float32 are replaced; K, R, t, the voxels are kept (the crop keeps R, the
+    viewing direction up to the object's offset from the image centre; it
+    changes the apparent distance, so t and K no longer project the object
+    onto the cropped mask)."""
+    rgb, mask = views.rgb.numpy(), views.mask.numpy()
+    out_rgb, out_mask = np.empty_like(rgb), np.empty_like(mask)
+    margin = margin_of_fill(fill)
+    for i in range(len(rgb)):
+        out_rgb[i], out_mask[i], _ = crop_object(rgb[i], mask[i], rgb.shape[1], margin)
+    return replace(views, rgb=torch.from_numpy(out_rgb), mask=torch.from_numpy(out_mask))
 
 
 def _load_split(info, split, views_per_instance, seed, required=True):
@@ -222,10 +268,12 @@ class Subject:
     meanshape_source: str
     distance: float
     device: object
+    crop_fill: float | None = None
+    """With ``--crop``: the fill every view was cropped at (:func:`crop_views`)."""
 
 
 def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
-                 device, log) -> Subject:
+                 device, log, crop=False) -> Subject:
     """Step 1, the checks: the run, its dataset and the views of both
     splits, or an :class:`EvalError` saying what does not fit."""
     dev = device_of(device)
@@ -267,8 +315,14 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
         meanshape, ms_source = info.meanshape, "dataset meanshape.npy"
     else:
         meanshape, ms_source = ms_model, "run checkpoint"
+    fill = None
+    if crop:
+        fill = expected_fill(model, record.camera.K(), record.camera.distance)
+        log(f"s3d-eval: {run_dir}: every view cropped as a photo, at the run's fill {fill:.3f}")
+        test = crop_views(test, fill)
+        val = crop_views(val, fill) if val is not None else None
     return Subject(Path(run_dir), ckpt, record, model, info, same, test, val, meanshape,
-                   ms_source, record.camera.distance, dev)
+                   ms_source, record.camera.distance, dev, fill)
 
 
 def predictions(sub: Subject, batch_size=64):
@@ -336,7 +390,11 @@ def _spread_numbers(sub: Subject, P, th) -> dict:
 def _hull_numbers(sub: Subject, P, PV, thresholds, threshold) -> dict:
     """The single-view visual hull's IoU: the mean shape carved by each
     view's mask through the true camera (no network), at a threshold chosen
-    on val as the network's is."""
+    on val as the network's is; not made of cropped views, whose masks the
+    true camera no longer projects onto."""
+    if sub.crop_fill is not None:
+        return {"visual_hull_iou": math.nan, "visual_hull_threshold": math.nan}
+
     def hull(views):
         return E.visual_hull(sub.meanshape, views.mask.numpy(), views.K.numpy(),
                              views.R.numpy(), views.t.numpy())
@@ -463,6 +521,9 @@ def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed)
         "split": split, "val_split": val_split if PV is not None else None,
         "views_per_instance": int(views_per_instance), "seed": int(seed),
         "view_selection": "s3d_model.data.choose_views(seed, model id)",
+        "input": ("as rendered" if sub.crop_fill is None else
+                  f"cropped as photos (s3d_data.crop, fill {sub.crop_fill:.3f})"),
+        "crop_fill": sub.crop_fill,
         "n_instances": len(sub.test.model_ids), "n_views": int(len(P["iou"])),
         "n_val_instances": len(sub.val.model_ids) if sub.val is not None else 0,
         "n_val_views": int(len(PV["iou"])) if PV is not None else 0,
@@ -472,7 +533,7 @@ def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed)
 def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_instance=2,
                  seed=0, size_m=None, device="auto", threshold=None,
                  thresholds=E.DEFAULT_THRESHOLDS, n_points=E.DEFAULT_POINTS, batch_size=64,
-                 log=None):
+                 crop=False, log=None):
     """Evaluate one run; returns (report dict, predictions, val predictions or None, extras).
 
     The report (``report.json``) holds at least ``iou``, ``iou_threshold``,
@@ -481,11 +542,13 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
     manifest sha256 (``dataset.manifest_sha256``).
     threshold: fix the threshold instead of choosing it on val (recorded
       as ``iou_threshold_source = "fixed"``).
+    crop: crop every view as a photo (:func:`crop_views` at the run's fill),
+      the way ``s3d-predict`` feeds photos to the network.
     """
     log = log or (lambda msg: None)
     t0 = time.time()
     sub = open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
-                       device, log)
+                       device, log, crop)
     P, PV = predictions(sub, batch_size)
     shape = shape_numbers(sub, P, PV, threshold, thresholds, val_split)
     pose, el_range = pose_numbers(sub, P, PV, split, val_split)
@@ -702,6 +765,9 @@ def details_markdown(r):
              f"{r['n_views']} views; {r['val_split']}: {r['n_val_instances']} instances, "
              f"{r['n_val_views']} views; {r['views_per_instance']} views per instance drawn "
              f"with seed {r['seed']}.")
+    if r.get("crop_fill") is not None:
+        L.append(f"- Input: {r['input']}: every view cropped by its mask as s3d-predict crops "
+                 "a photo (no visual hull: the true camera does not project onto a crop).")
     sweep = r["iou_sweep_val"]
     if sweep:
         L.append(f"- Threshold: {r['iou_threshold']:g}, chosen on {r['iou_threshold_source']} "
@@ -812,7 +878,7 @@ def _write_all(stage, results, single, split, pictures):
 
 def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val",
              views_per_instance=2, seed=0, size_m=None, device="auto", threshold=None,
-             n_points=E.DEFAULT_POINTS, pictures=True, log=None):
+             n_points=E.DEFAULT_POINTS, pictures=True, crop=False, log=None):
     """Evaluate runs and write the report(s); returns the list of reports.
 
     data_dirs: one dataset (or a directory of datasets, chosen by each run's
@@ -847,7 +913,7 @@ def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val"
         report, P, PV, extras = evaluate_run(
             run, data, split=split, val_split=val_split, views_per_instance=views_per_instance,
             seed=seed, size_m=size, device=device, threshold=threshold, n_points=n_points,
-            log=log)
+            crop=crop, log=log)
         report["label"] = label
         results.append((report, P, PV, extras))
     single = len(results) == 1

@@ -55,8 +55,7 @@ from s3d_data.files import atomic_write_bytes, png_bytes, staged_dir
 
 from . import metrics as E
 from . import viz
-from .evaluate import EvalError, device_of, open_run
-from .projection import extrinsics, project_silhouette
+from .evaluate import EvalError, device_of, expected_fill, open_run
 from .run import RunRecord
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -64,9 +63,6 @@ MASK_MARKS = (".mask", "_mask", "-mask")
 DEFAULT_POINTS = 4096
 DEFAULT_THRESHOLD = 0.5
 """The voxel threshold of a run that s3d-eval has not evaluated."""
-EMPTY_FILL = 0.58
-"""The crop fill where the run's mean shape has no cell above the level
-(about what a rendered mug fills)."""
 
 
 class PredictError(ValueError):
@@ -132,29 +128,6 @@ class Predictor:
 
 
 # --------------------------------------------------------------------------- run
-
-def expected_fill(model, K, distance, level=0.3):
-    """How much of the image side the run's mean shape fills in a rendered
-    view: the median over 12 azimuths (elevation mid-range) of the longest
-    side of the silhouette's bounding box, over the image side."""
-    ms = (model.meanshape.detach().cpu().float() > level).float()
-    if not ms.any():
-        return EMPTY_FILL
-    lo, hi = (float(x) for x in model.elevation_range.cpu())
-    az = torch.arange(0.0, 360.0, 30.0)
-    R, t = extrinsics(az, torch.full_like(az, 0.5 * (lo + hi)), distance)
-    size = model.image_size
-    Kt = torch.as_tensor(K, dtype=torch.float32).expand(len(az), 3, 3)
-    with torch.no_grad():
-        sil = project_silhouette(ms.expand(len(az), -1, -1, -1), Kt, R.float(), t.float(), size,
-                                 2 * ms.shape[0]).numpy()
-    fr = []
-    for s in sil:
-        ys, xs = np.nonzero(s > 0.5)
-        if len(ys):
-            fr.append(max(ys.max() - ys.min() + 1, xs.max() - xs.min() + 1) / size)
-    return float(np.median(fr)) if fr else EMPTY_FILL
-
 
 def load_predictor(run_dir, device="auto", threshold=None, fill=None) -> Predictor:
     """The run ``run_dir`` (or its checkpoint file) ready to predict."""

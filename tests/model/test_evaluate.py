@@ -219,3 +219,23 @@ def test_a_fixed_threshold_and_a_missing_val_split(smoke_run, mug_dataset, tmp_p
     rep = json.loads((tmp_path / "b" / "report.json").read_text())
     assert rep["iou_threshold"] == 0.45 and rep["iou_threshold_source"] == "fixed"
     assert not (tmp_path / "b" / "predictions_val.npz").exists()
+
+
+def test_crop_evaluates_views_as_predict_sees_photos(smoke_run, mug_dataset, tmp_path):
+    # --crop: each view goes in as s3d-predict takes a photo with its mask, so
+    # the evaluation's occupancy of a view is the predictor's of that photo.
+    from s3d_data import shards
+    from s3d_model import load_predictor
+    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "c", "--crop",
+                      "--threshold", 0.4, "--no-pictures", "--points", 64, "--device", "cpu")
+    assert code == 0, text
+    rep = json.loads((tmp_path / "c" / "report.json").read_text())
+    p = load_predictor(smoke_run, device="cpu")
+    assert rep["crop_fill"] == pytest.approx(p.fill) and rep["input"].startswith("cropped")
+    assert rep["visual_hull_iou"] is None or not np.isfinite(rep["visual_hull_iou"])
+    P = np.load(tmp_path / "c" / "predictions.npz")
+    views = {(v["model_id"], v["view"]): v for v in shards.iter_views(mug_dataset, "test")}
+    key = (str(P["model_id"][0]), int(P["view"][0]))
+    out = p.predict(views[key]["rgb"], views[key]["mask"])
+    np.testing.assert_allclose(out["occupancy"], P["occupancy"][0], atol=1e-5)
+    assert out["pose"]["azimuth_deg"] == pytest.approx(float(P["azimuth"][0]), abs=1e-3)
