@@ -183,12 +183,10 @@ def _load_split(info, split, views_per_instance, seed, required=True):
 
 # --------------------------------------------------------------------------- inference
 
-def predict_viewset(model, views, device, batch_size, distance, size, depth_samples,
-                    framing="rendered"):
+def predict_viewset(model, views, device, batch_size, distance, size, depth_samples):
     """The network's predictions for every view of a ViewSet (numpy), through
     :meth:`S3DNet.infer` with each view's mask and K (re-projection at
-    ``size`` pixels, ``depth_samples`` per ray, camera ``distance``;
-    ``framing`` "cropped" for views cropped as photos, :func:`crop_views`).
+    ``size`` pixels, ``depth_samples`` per ray, camera ``distance``).
 
     Returns dict: ``model_id`` (M,) str, ``view`` (M,) int, ``occupancy``
     (M, N, N, N) float32 (before thresholding), ``azimuth``, ``elevation``
@@ -207,7 +205,7 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
         for idx in batches(len(views), batch_size):
             out = model.infer(views.rgb[idx].to(device), views.mask[idx].to(device),
                               views.K[idx].to(device), distance, size, depth_samples,
-                              choices=(sil,), framing=framing)
+                              choices=(sil,))
             chosen = out.pose()
             acc["occupancy"].append(out.voxels.cpu().numpy().astype(np.float32))
             acc["azimuth"].append(chosen["azimuth"].double().cpu().numpy())
@@ -330,8 +328,7 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
 def predictions(sub: Subject, batch_size=64):
     """Step 2: the network's predictions of the test and the val views."""
     args = dict(distance=sub.distance, size=sub.record.silhouette_size,
-                depth_samples=sub.record.depth_samples,
-                framing="rendered" if sub.crop_fill is None else "cropped")
+                depth_samples=sub.record.depth_samples)
     P = predict_viewset(sub.model, sub.test, sub.device, batch_size, **args)
     PV = predict_viewset(sub.model, sub.val, sub.device, batch_size, **args) \
         if sub.val is not None else None

@@ -158,50 +158,14 @@ MIRROR_AXES = {"x": 0, "z": 2}
 """Voxel axis ([x, y, z]) that a category's mirror plane (x = 0, z = 0) flips."""
 
 
-REFRAME_FILL = 0.75
-"""With a cropped input (``framing = "cropped"``), both silhouettes are
-re-framed so their box's longer side fills this share of the side before they
-are compared (:func:`reframe`)."""
-
-
-def reframe(sil, fill: float = REFRAME_FILL):
-    """Silhouettes resampled so that the bounding box of their pixels >= 0.5
-    is centred and its longer side fills ``fill`` of the image side: what a
-    crop by the mask does, so two silhouettes of one shape framed at another
-    scale or place compare as equal.  sil: (N, s, s) in [0, 1]; an empty one
-    is returned as it is.  Returns (N, s, s)."""
-    N, s, _ = sil.shape
-    on = sil >= 0.5
-    idx = torch.arange(s, device=sil.device)
-    rows, cols = on.any(2), on.any(1)
-    r0 = torch.where(rows, idx, s).min(1).values
-    r1 = torch.where(rows, idx, -1).max(1).values + 1
-    c0 = torch.where(cols, idx, s).min(1).values
-    c1 = torch.where(cols, idx, -1).max(1).values + 1
-    full = r1 > 0
-    side = torch.maximum(r1 - r0, c1 - c0).clamp(min=1).float()
-    scale = torch.where(full, side / (fill * s), torch.ones_like(side))
-    cx = torch.where(full, (c0 + c1).float() / s - 1.0, torch.zeros_like(side))
-    cy = torch.where(full, (r0 + r1).float() / s - 1.0, torch.zeros_like(side))
-    theta = torch.zeros(N, 2, 3, device=sil.device)
-    theta[:, 0, 0] = theta[:, 1, 1] = scale
-    theta[:, 0, 2], theta[:, 1, 2] = cx, cy
-    grid = F.affine_grid(theta, (N, 1, s, s), align_corners=False)
-    return F.grid_sample(sil[:, None].float(), grid, mode="bilinear", padding_mode="zeros",
-                         align_corners=False)[:, 0]
-
-
-def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples, framing="rendered"):
+def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples):
     """How well each pose hypothesis explains a mask: (B, M) mean squared
     difference between the silhouette of ``voxels[b]`` (B, N, N, N) seen
     through each rotation ``R[b, m]`` (B, M, 3, 3) -- K (B, 3, 3) of the
     mask's image, t = (0, 0, ``distance``) -- rendered at ``size`` pixels
     with ``depth_samples`` per ray, and ``mask[b]`` (B, H, H) box-filtered
     to ``size`` (which must divide H).  The training's best hypothesis and
-    the test-time re-projection choice are both its argmin; no gradients.
-    ``framing = "cropped"`` (a photo cropped by its mask, whose scale and
-    place no longer follow from K and the distance): both silhouettes are
-    :func:`reframe`-d before the comparison."""
+    the test-time re-projection choice are both its argmin; no gradients."""
     B, m = R.shape[:2]
     H = mask.shape[-1]
     if H % size:
@@ -214,11 +178,7 @@ def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples, framing
         sil = project_silhouette(voxels.float().repeat_interleave(m, 0),
                                  K_s.repeat_interleave(m, 0), R.float().reshape(B * m, 3, 3), t,
                                  size, depth_samples)
-        sil = sil.reshape(B, m, size, size)
-        if framing == "cropped":
-            sil = reframe(sil.reshape(B * m, size, size)).reshape(B, m, size, size)
-            mask_s = reframe(mask_s[:, 0])[:, None]
-        return ((sil - mask_s) ** 2).mean((-1, -2))
+        return ((sil.reshape(B, m, size, size) - mask_s) ** 2).mean((-1, -2))
 
 
 CHOICES = ("selector", "silhouette", "silhouette_meanshape", "student")
@@ -398,15 +358,15 @@ class S3DNet(nn.Module):
         return {k: v[ar, index] for k, v in pose.items()
                 if k not in ("logits", "student") and v is not None}
 
-    def _by_silhouette(self, pose, shape, mask, K, distance, size, depth_samples, framing):
+    def _by_silhouette(self, pose, shape, mask, K, distance, size, depth_samples):
         B, m = pose["azimuth"].shape
         if m == 1:
             return torch.zeros(B, dtype=torch.long, device=mask.device)
         return silhouette_errors(shape, K, pose["R"], distance, mask, size,
-                                 depth_samples, framing).argmin(1)
+                                 depth_samples).argmin(1)
 
     def infer(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None,
-              choices=(), framing="rendered") -> Inference:
+              choices=()) -> Inference:
         """The one inference path: images (B, H, W, 3) uint8 -> voxels and a pose.
 
         Without a mask the selector chooses the pose.  With the input's
@@ -415,9 +375,6 @@ class S3DNet(nn.Module):
         re-projection at ``size`` pixels and ``depth_samples`` per ray, the
         run's silhouette size and depth samples) is made, and so are the
         other ``choices`` asked for (for a report of every way to choose).
-        ``framing``: ``"rendered"`` (the view as the camera made it) or
-        ``"cropped"`` (a photo cropped by its mask: the re-projection compares
-        framed silhouettes, :func:`silhouette_errors`).
         """
         code = self.encode(rgb).float()
         dv = self.residual(code)
@@ -436,7 +393,7 @@ class S3DNet(nn.Module):
                     shape = (V if name == "silhouette"
                              else self.meanshape.expand(B, -1, -1, -1))
                     made[name] = self._by_silhouette(pose, shape, mask, K, distance, size,
-                                                     depth_samples, framing)
+                                                     depth_samples)
         return Inference(V, dv, pose, made, chosen, pose.get("student"))
 
     def forward(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None):

@@ -384,9 +384,8 @@ def run_network(predictor: Predictor, net_rgb, net_mask=None):
         mask = torch.from_numpy(np.array(net_mask, dtype=np.float32)).to(dev)
         K = torch.as_tensor(predictor.K, dtype=torch.float32, device=dev).expand(len(x), 3, 3)
     with torch.no_grad():
-        # a mask comes only with a photo cropped by it (prepare_input)
         out = model.infer(x, mask, K, predictor.distance, record.silhouette_size,
-                          record.depth_samples, framing="cropped")
+                          record.depth_samples)
     sel, hyp = out.pose(), out.hypotheses
     V = out.voxels.cpu().numpy()
     probs = (torch.softmax(hyp["logits"], -1).cpu().numpy() if hyp["logits"] is not None

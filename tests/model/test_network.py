@@ -232,18 +232,3 @@ def test_the_paper_residual_adds_without_bounds():
     dv = torch.full((1, 32, 32, 32), 0.7)
     V = model.compose(dv)
     torch.testing.assert_close(V, torch.from_numpy(_meanshape())[None] + 0.7)
-
-
-def test_reframe_makes_a_silhouette_independent_of_its_scale_and_place():
-    from s3d_model.network import REFRAME_FILL, reframe
-    s = 32
-    a = torch.zeros(2, s, s)
-    a[0, 8:24, 12:20] = 1.0          # 16 x 8, centred
-    a[1, 2:10, 1:5] = 1.0            # the same shape at half the size, in a corner
-    r = reframe(a)
-    iou = torch.minimum(r[0], r[1]).sum() / torch.maximum(r[0], r[1]).sum()
-    assert iou > 0.9
-    on = (r[1] >= 0.5).nonzero()
-    assert on[:, 0].max() - on[:, 0].min() + 1 == round(REFRAME_FILL * s)   # the long side
-    assert abs(float(on[:, 1].float().mean()) - (s - 1) / 2) < 0.6            # centred
-    assert reframe(torch.zeros(1, s, s)).sum() == 0                           # empty stays
