@@ -8,6 +8,7 @@ mesh library):
   :func:`resolve_spec` (command-line overrides), :class:`SpecError`;
 - datasets: :func:`render_dataset`, :func:`merge_parts`, :func:`build_images`
   (photographs, Pix3D), :func:`meanshape_dataset`, :func:`meanshape_surface`;
+- photos: :func:`crop_object` (the one crop of ``s3d-data images`` and ``s3d-predict``);
 - reading: :func:`iter_views`, :func:`iter_samples`, :func:`read_manifest`,
   :class:`DatasetError`;
 - geometry: :func:`camera_center`, :func:`look_at`, :func:`rotation_from_angles`,
@@ -26,7 +27,7 @@ _EXPORTS = {
     "RenderSpec": "specs", "load_spec": "specs", "spec_from_dict": "specs",
     "SpecError": "specs", "resolve_spec": "pipeline",
     "render_dataset": "dataset", "merge_parts": "dataset", "RenderSummary": "dataset",
-    "build_images": "images", "meanshape_dataset": "meanshape",
+    "build_images": "images", "crop_object": "crop", "meanshape_dataset": "meanshape",
     "meanshape_surface": "meanshape",
     "iter_views": "shards", "iter_samples": "shards", "read_manifest": "shards",
     "DatasetError": "shards",
