@@ -163,11 +163,16 @@ def crop_views(views: ViewSet, fill: float) -> ViewSet:
     float32 are replaced; K, R, t, the voxels are kept (the crop keeps R, the
     viewing direction up to the object's offset from the image centre; it
     changes the apparent distance, so t and K no longer project the object
-    onto the cropped mask)."""
+    onto the cropped mask).  Raises :class:`EvalError` for a view whose
+    mask is empty."""
     rgb, mask = views.rgb.numpy(), views.mask.numpy()
     out_rgb, out_mask = np.empty_like(rgb), np.empty_like(mask)
     margin = margin_of_fill(fill)
     for i in range(len(rgb)):
+        if not (mask[i] >= 0.5).any():
+            who = views.model_ids[int(views.model_index[i])]
+            raise EvalError(f"--crop: view {int(views.view[i])} of {who} has an empty mask, "
+                            "so there is nothing to crop around; evaluate without --crop")
         out_rgb[i], out_mask[i], _ = crop_object(rgb[i], mask[i], rgb.shape[1], margin)
     return replace(views, rgb=torch.from_numpy(out_rgb), mask=torch.from_numpy(out_mask))
 
