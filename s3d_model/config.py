@@ -159,6 +159,15 @@ class DataConfig(_Config):
     pose (the method), or the ``true`` one of each view (a diagnostic that
     splits shape from pose: what the shape learns when the pose is right;
     needs a dataset with cameras, and trains no pose)."""
+    crop_fill: float = setting(0.0, 0.0, 1.0)
+    """0: the views as rendered (the object at the spec's fixed distance, a
+    mug filling about half the side).  In [0.05, 1]: every train and val view
+    cropped by its mask as ``s3d-predict`` crops a photo, the mask's bounding
+    box filling this share of the side, with K mapped through the crop so the
+    silhouettes still project exactly (:func:`s3d_model.data.crop_views`).
+    The network then never sees the object's apparent size or place, as with
+    photos, and the loss sees the object at more pixels; ``s3d-eval`` and
+    ``s3d-predict`` crop at the same fill."""
     hypothesis_shape: str = setting("predicted", choices=("predicted", "meanshape"))
     """The shape projected to score the hypotheses in training: the
     ``predicted`` V, or the ``meanshape`` (as in stage 1, where V is the mean
@@ -270,6 +279,9 @@ class TrainConfig(_Config):
         if d.hypothesis_size > d.silhouette_size or d.silhouette_size % d.hypothesis_size:
             raise ConfigError(f"[data] hypothesis_size = {d.hypothesis_size} must divide "
                               f"silhouette_size = {d.silhouette_size}")
+        if 0.0 < d.crop_fill < 0.05:
+            raise ConfigError(f"[data] crop_fill = {d.crop_fill:g}: 0 (views as rendered) or "
+                              "between 0.05 and 1")
         m = self.model
         if m.shape_prior == "none":
             for key, value in (("[model] pose_select_shape", m.pose_select_shape),

@@ -18,7 +18,7 @@ import contextlib
 import json
 import math
 import tarfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from s3d_data import shards
 from s3d_data.cameras import stable_hash
+from s3d_data.crop import crop_object, margin_of_fill
 from s3d_data.files import file_sha256
 
 
@@ -113,6 +114,37 @@ class ViewSet:
             out["voxels"] = self.voxels[self.model_index[index]]
         return {k: (v.to(device) if torch.is_tensor(v) and k != "index" else v)
                 for k, v in out.items()}
+
+
+def crop_views(views: ViewSet, fill: float, camera: str = "kept") -> ViewSet:
+    """The views as photos reach the network: each image and mask through
+    :func:`s3d_data.crop.crop_object` at ``fill`` (the crop ``s3d-predict``
+    and ``s3d-data images`` make), rgb (M, H, W, 3) uint8 and mask
+    (M, H, W) float32 replaced, R, t and the voxels kept.
+
+    camera: ``"kept"`` keeps K, as ``s3d-predict`` does with a photo whose
+    camera it does not know (K then no longer projects the object onto the
+    cropped mask); ``"cropped"`` maps it through the crop, K' = H^-1 K with
+    H the crop's output-to-image pixel map, so K', R, t project the object
+    exactly onto the cropped mask (what ``[data] crop_fill`` trains with).
+    Raises :class:`DataError` naming a view whose mask is empty.
+    """
+    if camera not in ("kept", "cropped"):
+        raise ValueError(f"crop_views: camera {camera!r}")
+    rgb, mask = views.rgb.numpy(), views.mask.numpy()
+    out_rgb, out_mask = np.empty_like(rgb), np.empty_like(mask)
+    K = views.K.clone()
+    margin = margin_of_fill(fill)
+    for i in range(len(rgb)):
+        if not (mask[i] >= 0.5).any():
+            who = views.model_ids[int(views.model_index[i])]
+            raise DataError(f"view {int(views.view[i])} of {who} has an empty mask, so there "
+                            "is nothing to crop around")
+        out_rgb[i], out_mask[i], crop = crop_object(rgb[i], mask[i], rgb.shape[1], margin)
+        if camera == "cropped":
+            H = torch.tensor(crop["H"], dtype=torch.float64)
+            K[i] = (torch.linalg.inv(H) @ views.K[i].double()).float()
+    return replace(views, rgb=torch.from_numpy(out_rgb), mask=torch.from_numpy(out_mask), K=K)
 
 
 def resolve_dataset_dir(path) -> Path:

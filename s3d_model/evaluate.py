@@ -51,13 +51,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from s3d_data.crop import crop_object, margin_of_fill
 from s3d_data.files import (DeviceError, atomic_write_npz, atomic_write_png, atomic_write_text,
                             resolve_device, staged_dir)
 
 from . import metrics as E
 from . import viz
-from .data import DataError, ViewSet, batches, dataset_info, load_views, resolve_dataset_dir
+from .data import (DataError, ViewSet, batches, crop_views, dataset_info, load_views,
+                   resolve_dataset_dir)
 from .network import S3DNet
 from .projection import extrinsics, project_silhouette
 from .run import CHECKPOINT, RunError, RunRecord, load_run, run_dir_of, save_threshold
@@ -156,25 +156,38 @@ def expected_fill(model, K, distance, level=0.3):
     return float(np.median(fr)) if fr else EMPTY_FILL
 
 
-def crop_views(views: ViewSet, fill: float) -> ViewSet:
-    """The views as photos reach the network: each image and mask through
-    :func:`s3d_data.crop.crop_object` at ``fill``, the crop ``s3d-predict``
-    and ``s3d-data images`` make.  rgb (M, H, W, 3) uint8 and mask (M, H, W)
-    float32 are replaced; K, R, t, the voxels are kept (the crop keeps R, the
-    viewing direction up to the object's offset from the image centre; it
-    changes the apparent distance, so t and K no longer project the object
-    onto the cropped mask).  Raises :class:`EvalError` for a view whose
-    mask is empty."""
-    rgb, mask = views.rgb.numpy(), views.mask.numpy()
-    out_rgb, out_mask = np.empty_like(rgb), np.empty_like(mask)
-    margin = margin_of_fill(fill)
-    for i in range(len(rgb)):
-        if not (mask[i] >= 0.5).any():
-            who = views.model_ids[int(views.model_index[i])]
-            raise EvalError(f"--crop: view {int(views.view[i])} of {who} has an empty mask, "
-                            "so there is nothing to crop around; evaluate without --crop")
-        out_rgb[i], out_mask[i], _ = crop_object(rgb[i], mask[i], rgb.shape[1], margin)
-    return replace(views, rgb=torch.from_numpy(out_rgb), mask=torch.from_numpy(out_mask))
+def input_fill(model, record) -> float:
+    """The fill a run frames a photo at (:func:`s3d_data.crop.crop_object`):
+    its ``[data] crop_fill`` when it trained on crops, else how much of a
+    rendered view its mean shape fills (:func:`expected_fill`)."""
+    if record.config.data.crop_fill:
+        return float(record.config.data.crop_fill)
+    return expected_fill(model, record.camera.K(), record.camera.distance)
+
+
+def input_intrinsics(model, record, fill) -> np.ndarray:
+    """(3, 3) K for a photo cropped at ``fill``, whose camera is unknown: the
+    run's rendered camera zoomed about the image centre by ``fill`` over what
+    the mean shape fills in a rendered view, so the mean shape at the run's
+    distance fills ``fill`` of the crop (as each cropped training view's own
+    K' makes its object do).  The rendered K itself for a run that trained
+    on views as rendered, cropped at its default fill."""
+    K = np.array(record.camera.K(), dtype=np.float64)
+    zoom = float(fill) / expected_fill(model, K, record.camera.distance)
+    c = record.camera.image_size / 2.0
+    K[0, 0] *= zoom
+    K[1, 1] *= zoom
+    K[0, 2] = K[1, 2] = c
+    return K
+
+
+def _crop(views, fill, camera):
+    if views is None:
+        return None
+    try:
+        return crop_views(views, fill, camera)
+    except DataError as e:
+        raise EvalError(f"cropping the views: {e}; evaluate without --crop") from None
 
 
 def _load_split(info, split, views_per_instance, seed, required=True):
@@ -274,7 +287,12 @@ class Subject:
     distance: float
     device: object
     crop_fill: float | None = None
-    """With ``--crop``: the fill every view was cropped at (:func:`crop_views`)."""
+    """The fill every view was cropped at (:func:`s3d_model.data.crop_views`):
+    with ``--crop``, or always for a run trained on crops; None as rendered."""
+    crop_camera: str | None = None
+    """``"kept"`` (``--crop`` of a run trained as rendered: K kept, as
+    ``s3d-predict`` keeps it) or ``"cropped"`` (a run trained on crops: K
+    mapped through each crop); None as rendered."""
 
 
 def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
@@ -320,14 +338,19 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
         meanshape, ms_source = info.meanshape, "dataset meanshape.npy"
     else:
         meanshape, ms_source = ms_model, "run checkpoint"
-    fill = None
-    if crop:
-        fill = expected_fill(model, record.camera.K(), record.camera.distance)
+    fill = camera = None
+    if record.config.data.crop_fill:
+        # The network never saw a view as rendered: crop as training did.
+        fill, camera = record.config.data.crop_fill, "cropped"
+        log(f"s3d-eval: {run_dir}: trained on crops; every view cropped at its fill {fill:.3f}, "
+            "K mapped through the crop")
+    elif crop:
+        fill, camera = input_fill(model, record), "kept"
         log(f"s3d-eval: {run_dir}: every view cropped as a photo, at the run's fill {fill:.3f}")
-        test = crop_views(test, fill)
-        val = crop_views(val, fill) if val is not None else None
+    if fill is not None:
+        test, val = _crop(test, fill, camera), _crop(val, fill, camera)
     return Subject(Path(run_dir), ckpt, record, model, info, same, test, val, meanshape,
-                   ms_source, record.camera.distance, dev, fill)
+                   ms_source, record.camera.distance, dev, fill, camera)
 
 
 def predictions(sub: Subject, batch_size=64):
@@ -396,8 +419,8 @@ def _hull_numbers(sub: Subject, P, PV, thresholds, threshold) -> dict:
     """The single-view visual hull's IoU: the mean shape carved by each
     view's mask through the true camera (no network), at a threshold chosen
     on val as the network's is; not made of cropped views, whose masks the
-    true camera no longer projects onto."""
-    if sub.crop_fill is not None:
+    true camera no longer projects onto (``--crop`` with K kept)."""
+    if sub.crop_camera == "kept":
         return {"visual_hull_iou": math.nan, "visual_hull_threshold": math.nan}
 
     def hull(views):
@@ -527,8 +550,10 @@ def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed)
         "views_per_instance": int(views_per_instance), "seed": int(seed),
         "view_selection": "s3d_model.data.choose_views(seed, model id)",
         "input": ("as rendered" if sub.crop_fill is None else
-                  f"cropped as photos (s3d_data.crop, fill {sub.crop_fill:.3f})"),
+                  f"cropped as photos (s3d_data.crop, fill {sub.crop_fill:.3f}, K "
+                  f"{'kept' if sub.crop_camera == 'kept' else 'mapped through the crop'})"),
         "crop_fill": sub.crop_fill,
+        "crop_camera": sub.crop_camera,
         "n_instances": len(sub.test.model_ids), "n_views": int(len(P["iou"])),
         "n_val_instances": len(sub.val.model_ids) if sub.val is not None else 0,
         "n_val_views": int(len(PV["iou"])) if PV is not None else 0,
@@ -547,7 +572,7 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
     manifest sha256 (``dataset.manifest_sha256``).
     threshold: fix the threshold instead of choosing it on val (recorded
       as ``iou_threshold_source = "fixed"``).
-    crop: crop every view as a photo (:func:`crop_views` at the run's fill),
+    crop: crop every view as a photo (:func:`s3d_model.data.crop_views` at the run's fill),
       the way ``s3d-predict`` feeds photos to the network.
     """
     log = log or (lambda msg: None)
@@ -771,8 +796,11 @@ def details_markdown(r):
              f"{r['n_val_views']} views; {r['views_per_instance']} views per instance drawn "
              f"with seed {r['seed']}.")
     if r.get("crop_fill") is not None:
+        why = ("no visual hull: the true camera does not project onto a crop"
+               if r.get("crop_camera", "kept") == "kept" else
+               "the run trained on crops, so it is evaluated on crops")
         L.append(f"- Input: {r['input']}: every view cropped by its mask as s3d-predict crops "
-                 "a photo (no visual hull: the true camera does not project onto a crop).")
+                 f"a photo ({why}).")
     sweep = r["iou_sweep_val"]
     if sweep:
         L.append(f"- Threshold: {r['iou_threshold']:g}, chosen on {r['iou_threshold_source']} "

@@ -10,9 +10,10 @@ mask the image goes through :func:`s3d_data.crop.crop_object`, the crop
 ``s3d-data images`` makes for fine-tuning: composited onto white (the renders'
 background), cropped to a square around the mask's bounding box so that the
 object fills ``fill`` of the side (the paper's way of cancelling the
-translation of real images; ``fill`` defaults to how much of a rendered view
-the run's mean shape fills, :func:`expected_fill`) and resampled to the
-network's input.
+translation of real images; ``fill`` defaults to the run's
+:func:`s3d_model.evaluate.input_fill`: its ``[data] crop_fill`` when it
+trained on crops, else how much of a rendered view its mean shape fills) and
+resampled to the network's input.
 
 Output directory::
 
@@ -55,7 +56,7 @@ from s3d_data.files import atomic_write_bytes, png_bytes, staged_dir
 
 from . import metrics as E
 from . import viz
-from .evaluate import EvalError, device_of, expected_fill, open_run
+from .evaluate import EvalError, device_of, input_fill, input_intrinsics, open_run
 from .run import RunRecord
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -82,15 +83,14 @@ class Predictor:
     threshold: float
     threshold_source: str
     fill: float
+    K: np.ndarray
+    """(3, 3) intrinsics assumed for the network's input image, which the
+    re-projection pose choice projects through
+    (:func:`s3d_model.evaluate.input_intrinsics` at ``fill``)."""
 
     @property
     def image_size(self) -> int:
         return self.record.camera.image_size
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) intrinsics of the network's input image."""
-        return self.record.camera.K()
 
     @property
     def distance(self) -> float:
@@ -143,9 +143,10 @@ def load_predictor(run_dir, device="auto", threshold=None, fill=None) -> Predict
     else:
         th, src = DEFAULT_THRESHOLD, "default"
     if fill is None:
-        fill = expected_fill(model, record.camera.K(), record.camera.distance)
+        fill = input_fill(model, record)
     return Predictor(model=model, record=record, step=int(ckpt["step"]), run_dir=Path(run_dir),
-                     device=dev, threshold=th, threshold_source=src, fill=float(fill))
+                     device=dev, threshold=th, threshold_source=src, fill=float(fill),
+                     K=input_intrinsics(model, record, fill))
 
 
 # --------------------------------------------------------------------------- input

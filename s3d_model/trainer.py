@@ -65,7 +65,8 @@ from s3d_data.meanshape import shape_basis
 
 from . import metrics as M
 from .config import TrainConfig, load_config
-from .data import DataError, DatasetInfo, EpochSampler, ViewSet, dataset_info, load_views
+from .data import (DataError, DatasetInfo, EpochSampler, ViewSet, crop_views, dataset_info,
+                   load_views)
 from .losses import LOSSES
 from .network import build_model, decoder_resolution
 from .run import CHECKPOINT, CHECKPOINT_FORMAT, CONFIG, METRICS, SUMMARY, RunCamera, RunError
@@ -232,6 +233,13 @@ def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:
         if "is empty" not in str(e):
             raise
         val_set = None
+    if cfg.data.crop_fill:
+        try:
+            train_set = crop_views(train_set, cfg.data.crop_fill, camera="cropped")
+            if val_set is not None:
+                val_set = crop_views(val_set, cfg.data.crop_fill, camera="cropped")
+        except DataError as e:
+            raise TrainError(f"{info.path}: [data] crop_fill: {e}") from None
     if cfg.supervision == "voxels" and not (train_set.has_voxels and train_set.has_pose):
         raise TrainError(f"{info.path}: supervision = \"voxels\" needs a dataset with voxels "
                          "and cameras; this one has masks only")

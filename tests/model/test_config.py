@@ -125,3 +125,12 @@ def test_no_mean_shape_refuses_what_would_project_it(key):
         config_from_dict(cfg)
     assert config_from_dict({"base": "cpu", "basis_prior": 0.0,
                              "model": free}).model.shape_prior == "none"
+
+
+def test_crop_fill_is_off_or_a_fill(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('base = "smoke"\n[data]\ncrop_fill = 0.01\n')
+    with pytest.raises(ConfigError, match="crop_fill"):
+        load_config(path)
+    path.write_text('base = "smoke"\n[data]\ncrop_fill = 0.75\n')
+    assert load_config(path).data.crop_fill == 0.75

@@ -107,3 +107,36 @@ def test_broken_shard_is_a_data_error(mug_dataset, tmp_path):
     shard.write_bytes(shard.read_bytes()[:2000])
     with pytest.raises(DataError, match="val-"):
         load_views(dataset_info(copy), "val", 1, 0)
+
+
+def _projection_iou(views, size=64):
+    from s3d_model.projection import project_silhouette
+    sil = project_silhouette(views.voxels[views.model_index].float(), views.K, views.R, views.t,
+                             size, 64)
+    m = views.mask
+    return float(((sil * m).sum() / (sil + m - sil * m).sum()))
+
+
+def test_crop_views_maps_K_so_the_true_camera_projects_onto_the_crop(mug_dataset):
+    from s3d_model.data import crop_views
+    views = load_views(dataset_info(mug_dataset), "test", 2, 0)
+    as_rendered = _projection_iou(views)
+    cropped = crop_views(views, 0.8, camera="cropped")
+    kept = crop_views(views, 0.8, camera="kept")
+    assert torch.equal(cropped.rgb, kept.rgb) and torch.equal(cropped.mask, kept.mask)
+    assert torch.equal(kept.K, views.K) and not torch.equal(cropped.K, views.K)
+    # the object fills more of the crop: more mask pixels than as rendered
+    assert cropped.mask.sum() > 1.5 * views.mask.sum()
+    assert as_rendered > 0.85
+    assert _projection_iou(cropped) > as_rendered - 0.03
+    assert _projection_iou(kept) < as_rendered - 0.2
+
+
+def test_crop_views_refuses_a_view_with_an_empty_mask(mug_dataset):
+    from dataclasses import replace
+    from s3d_model.data import crop_views
+    views = load_views(dataset_info(mug_dataset), "test", 1, 0)
+    views = replace(views, mask=views.mask.clone())
+    views.mask[0] = 0.0
+    with pytest.raises(DataError, match="empty mask"):
+        crop_views(views, 0.5)

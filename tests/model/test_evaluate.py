@@ -240,13 +240,3 @@ def test_crop_evaluates_views_as_predict_sees_photos(smoke_run, mug_dataset, tmp
     np.testing.assert_allclose(out["occupancy"], P["occupancy"][0], atol=1e-5)
     assert out["pose"]["azimuth_deg"] == pytest.approx(float(P["azimuth"][0]), abs=1e-3)
 
-
-def test_crop_refuses_a_view_with_an_empty_mask(smoke_run, mug_dataset):
-    from dataclasses import replace
-    from s3d_model.data import dataset_info, load_views
-    from s3d_model.evaluate import EvalError, crop_views
-    views = load_views(dataset_info(mug_dataset), "test", 1, 0)
-    views = replace(views, mask=views.mask.clone())
-    views.mask[0] = 0.0
-    with pytest.raises(EvalError, match="empty mask"):
-        crop_views(views, 0.5)

@@ -214,6 +214,22 @@ def test_pose_select_silhouette_trains_and_validates(mug_dataset, tmp_path):
     assert model_from_checkpoint(tmp_path / "run").cfg.pose_select == "silhouette"
 
 
+def test_crop_fill_trains_on_crops_and_eval_and_predict_crop_as_it_did(mug_dataset, tmp_path):
+    from s3d_model.evaluate import evaluate
+    from s3d_model.predict import load_predictor
+    path = tmp_path / "crop.toml"
+    path.write_text('base = "smoke"\nsteps = 2\npose_steps = 1\nval_every = 2\n'
+                    '[data]\ncrop_fill = 0.8\n[model]\npose_select = "silhouette"\n')
+    s = train(mug_dataset, tmp_path / "run", path, progress=False)
+    assert s["status"] == "finished" and s["val"]["sil_iou"] > 0
+    [r] = evaluate([tmp_path / "run"], [mug_dataset], tmp_path / "eval", device="cpu",
+                   pictures=False, log=lambda m: None)
+    assert r["crop_fill"] == 0.8 and r["crop_camera"] == "cropped"
+    assert r["visual_hull_iou"] == r["visual_hull_iou"]  # K' projects: the hull is measured
+    p = load_predictor(tmp_path / "run", device="cpu")
+    assert p.fill == 0.8 and p.K[0, 0] > p.record.camera.K()[0, 0]
+
+
 def test_stop_on_collapse_exits_with_status_3(mug_dataset, tmp_path):
     cfg = tmp_path / "c.toml"
     # an untrained head predicts nearly one azimuth: past the pose stage this is a collapse
