@@ -134,7 +134,7 @@ def main():
         for v in range(len(Rs)):
             pose = cameras.opengl_pose(Rs[v], ts[v])
             views.append({"camera": pose.tolist(), "out": str(work / f"{ref.model_id}_{v:02d}.png"),
-                          "lights": [p.tolist() for p in light_poses(pose)]})
+                          "lights": [p.tolist() for p in light_poses(pose, spec.lighting.frame)]})
         models.append({"id": ref.model_id, "obj": str(obj), "color": color, "views": views})
     c, light = spec.camera, spec.lighting
     job = {"samples": args.samples, "size": spec.image.size, "fov_rad": float(np.radians(c.fov_deg)),

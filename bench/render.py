@@ -100,7 +100,7 @@ def fair(backend: str, models: int, real: str | None) -> dict:
     cpu0, start = _cpu_seconds(), time.perf_counter()
     refs = list_models(spec)
     renderer = pyrender.OffscreenRenderer(size * ss, size * ss)
-    # Lights attached to the camera as ours are (key from the upper left, fill from the right).
+    # Lights placed as ours are (the spec's [lighting] frame).
     from s3d_data.render import light_poses
     stages, views, done = _Stages(), 0, 0
     with tarfile.open(out, "w") as tar:
@@ -129,7 +129,7 @@ def fair(backend: str, models: int, real: str | None) -> dict:
             for v in range(len(Rs)):
                 pose = cameras.opengl_pose(Rs[v], ts[v])
                 scene.set_pose(cam, pose)
-                key_pose, fill_pose = light_poses(pose)  # attached to the camera, as ours
+                key_pose, fill_pose = light_poses(pose, light.frame)  # as ours
                 scene.set_pose(key, key_pose)
                 scene.set_pose(fill, fill_pose)
                 color, depth = renderer.render(scene, flags=pyrender.RenderFlags.SKIP_CULL_FACES)

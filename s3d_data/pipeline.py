@@ -135,7 +135,7 @@ def render_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> 
     rgb, mask, depth = renderer.render_images(
         out.mesh, K, Rs, ts, background=img.background, ambient=light.ambient,
         key_intensity=light.key_intensity, fill_intensity=light.fill_intensity,
-        znear=c.znear, zfar=c.distance + 1.0)
+        znear=c.znear, zfar=c.distance + 1.0, light_frame=light.frame)
     # Check what is stored: the 8-bit mask.
     out.images = rgb, (np.rint(mask * 255) / 255).astype(np.float32), depth
     res.times["render"] = time.perf_counter() - t

@@ -16,7 +16,7 @@ import textwrap
 import numpy as np
 import trimesh
 
-from .cameras import opengl_pose, scale_intrinsics
+from .cameras import extrinsics, opengl_pose, scale_intrinsics
 
 BACKENDS = ("egl", "osmesa")
 GL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri (EGL) or libosmesa6 (OSMesa)"
@@ -166,9 +166,21 @@ _KEY_LOCAL = _light_local((0.45, -0.6, -1.0))
 _FILL_LOCAL = _light_local((-0.8, 0.1, -1.0))
 
 
-def light_poses(camera_pose):
+LIGHTS_FRONT_VIEW = (180.0, 30.0)
+"""(azimuth, elevation) degrees of the view whose camera lights
+``[lighting] frame = "object"`` fixes to the object: from the front (−z)."""
+
+
+def light_poses(camera_pose, frame="camera"):
     """(4, 4) world poses of the key and the fill light for a camera pose
-    (:func:`s3d_data.cameras.opengl_pose`); each shines along its -z."""
+    (:func:`s3d_data.cameras.opengl_pose`); each shines along its -z.
+    frame: ``"camera"``, the lights move with the camera; ``"object"``, they
+    stay where they are for the view :data:`LIGHTS_FRONT_VIEW` (directional
+    lights: only their direction counts, so the distance is 1)."""
+    if frame == "object":
+        camera_pose = opengl_pose(*extrinsics(*LIGHTS_FRONT_VIEW, 1.0))
+    elif frame != "camera":
+        raise ValueError(f"light_poses: frame {frame!r}")
     return camera_pose @ _KEY_LOCAL, camera_pose @ _FILL_LOCAL
 
 
@@ -227,7 +239,8 @@ class Renderer:
         gl.delete()
 
     def render(self, mesh, K, Rs, ts, *, background=(1.0, 1.0, 1.0), ambient=0.35,
-               key_intensity=2.5, fill_intensity=1.0, znear=0.05, zfar=10.0, smooth=False):
+               key_intensity=2.5, fill_intensity=1.0, znear=0.05, zfar=10.0, smooth=False,
+               light_frame="camera"):
         """Render views of ``mesh`` (a trimesh in the object frame).
 
         K: (3, 3) intrinsics of the stored image (``image_size`` pixels).
@@ -235,16 +248,17 @@ class Renderer:
         Returns high-resolution buffers: color (V, S, S, 3) uint8 and depth
         (V, S, S) float32 camera-space z, 0 where empty; S = image_size * supersample.
         smooth: interpolate vertex normals (else flat faces).
+        light_frame: where the lights are fixed (:func:`light_poses`).
         Use :func:`downsample` for the stored images, or :meth:`render_images`.
         """
         colors, window = self._draw(mesh, K, Rs, ts, background, ambient, key_intensity,
-                                    fill_intensity, znear, zfar, smooth)
+                                    fill_intensity, znear, zfar, smooth, light_frame)
         return (np.ascontiguousarray(colors[:, ::-1, :, :3]),
                 _camera_depth(window[:, ::-1], znear, zfar))
 
     def render_images(self, mesh, K, Rs, ts, *, background=(1.0, 1.0, 1.0), ambient=0.35,
                       key_intensity=2.5, fill_intensity=1.0, znear=0.05, zfar=10.0,
-                      smooth=False):
+                      smooth=False, light_frame="camera"):
         """The stored images of views of ``mesh``: what :func:`downsample` makes
         of :meth:`render`'s buffers, bit for bit, without building them.
 
@@ -252,7 +266,7 @@ class Renderer:
         (V, H, H) float32 in [0, 1] and depth (V, H, H) float32; H = image_size.
         """
         colors, window = self._draw(mesh, K, Rs, ts, background, ambient, key_intensity,
-                                    fill_intensity, znear, zfar, smooth)
+                                    fill_intensity, znear, zfar, smooth, light_frame)
         f = self.supersample
         n = f * f
         rgb = ((block_sum(colors, f, np.uint16) + n // 2) // n)[:, ::-1, :, :3]
@@ -278,7 +292,7 @@ class Renderer:
                                   smooth=smooth)[0]
 
     def _draw(self, mesh, K, Rs, ts, background, ambient, key_intensity, fill_intensity,
-              znear, zfar, smooth):
+              znear, zfar, smooth, light_frame):
         """Draw the views and read back what the images need, one view at a time.
 
         Returns color (V, S, S, 4) uint8 RGBA and window depth (V, S, S)
@@ -331,7 +345,7 @@ class Renderer:
                     program.set_uniform("V", V)
                     program.set_uniform("P", P)
                     program.set_uniform("cam_pos", pose[:3, 3])
-                    for k, light in enumerate(light_poses(pose)):
+                    for k, light in enumerate(light_poses(pose, light_frame)):
                         program.set_uniform(f"directional_lights[{k}].direction", -light[:3, 2])
                     gl._bind_and_draw_primitive(primitive=primitive, pose=model,
                                                 program=program, flags=flags)

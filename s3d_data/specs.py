@@ -112,7 +112,8 @@ class CameraSpec(_Spec):
 
 @dataclass(frozen=True)
 class LightingSpec(_Spec):
-    """Lights; all attached to the camera so every view is lit alike."""
+    """Lights: a key and a fill, attached to the camera (every view lit
+    alike) or fixed to the object (``frame``)."""
 
     ambient: float = setting(0.35, 0.0, 10.0)
     """Ambient light intensity (grey)."""
@@ -120,6 +121,13 @@ class LightingSpec(_Spec):
     """Directional key light intensity, shining from above-left of the camera."""
     fill_intensity: float = setting(1.0, 0.0, 100.0)
     """Directional fill light intensity, shining from the right of the camera."""
+    frame: str = setting("camera", choices=("camera", "object"))
+    """Where the lights are fixed: ``camera``, moving with every view, so
+    each view is lit alike; ``object``, fixed in the object frame where the
+    camera's lights are for the view from the front (azimuth 180°, the −z
+    side of CONVENTIONS, elevation 30°), so the shading tells the front
+    from the back (a view from behind sees the back in the fill and the
+    ambient light only)."""
 
 
 @dataclass(frozen=True)

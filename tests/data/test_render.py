@@ -102,3 +102,28 @@ def test_render_images_equal_downsampled_buffers(renderer, mug):
     for e, g in zip(expected, got):
         assert e.dtype == g.dtype and e.shape == g.shape
         np.testing.assert_array_equal(e, g)
+
+
+def test_lights_fixed_to_the_object_tell_the_front_from_the_back(renderer):
+    # A cube: every view from az and az + 180 at the same elevation shows the
+    # same silhouette; lit by the camera they also look alike, lit from the
+    # object's front (-z) the view from behind is darker.
+    cube = box_mesh((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3))
+    K = cameras.intrinsics(64, 52.0)
+    Rs, ts = zip(*(cameras.extrinsics(a, 20.0, 2.0) for a in (180.0, 0.0)))
+    Rs, ts = np.stack(Rs), np.stack(ts)
+
+    def brightness(frame):
+        rgb, mask, _ = renderer.render_images(cube, K, Rs, ts, zfar=3.0, light_frame=frame)
+        return [float(rgb[i][mask[i] > 0.99].mean()) for i in range(2)]
+
+    front, back = brightness("camera")
+    assert abs(front - back) < 1.0
+    front, back = brightness("object")
+    assert front > back + 20.0
+    # the view LIGHTS_FRONT_VIEW is lit as its camera lights it, bit for bit
+    from s3d_data.render import LIGHTS_FRONT_VIEW
+    R, t = cameras.extrinsics(*LIGHTS_FRONT_VIEW, 2.0)
+    cam = renderer.render_images(cube, K, R[None], t[None], zfar=3.0)[0]
+    obj = renderer.render_images(cube, K, R[None], t[None], zfar=3.0, light_frame="object")[0]
+    np.testing.assert_array_equal(cam, obj)
