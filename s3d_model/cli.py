@@ -161,7 +161,9 @@ def train_main(data_dir, out, config, steps, resume, device, seed, init, quiet, 
               show_default=True, help="Points per surface for the Hausdorff distance.")
 @click.option("--crop", is_flag=True,
               help="Crop every view as s3d-predict crops a photo (by its mask, at the run's "
-                   "fill), to measure the network on inputs framed as photos reach it.")
+                   "fill, with the K it assumes for a photo), to measure the network on inputs "
+                   "framed as photos reach it. A run trained on crops ([data] crop_fill) is "
+                   "evaluated on crops anyway, each with its exact K unless --crop.")
 @_device
 @click.option("--no-pictures", is_flag=True, help="Skip the PNG pictures.")
 @_quiet_only_errors

@@ -290,9 +290,10 @@ class Subject:
     """The fill every view was cropped at (:func:`s3d_model.data.crop_views`):
     with ``--crop``, or always for a run trained on crops; None as rendered."""
     crop_camera: str | None = None
-    """``"kept"`` (``--crop`` of a run trained as rendered: K kept, as
-    ``s3d-predict`` keeps it) or ``"cropped"`` (a run trained on crops: K
-    mapped through each crop); None as rendered."""
+    """``"photo"`` (``--crop``: every view given the K ``s3d-predict``
+    assumes for a photo, :func:`input_intrinsics`) or ``"cropped"`` (a run
+    trained on crops, without ``--crop``: K mapped through each crop, exact);
+    None as rendered."""
 
 
 def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
@@ -339,15 +340,18 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
     else:
         meanshape, ms_source = ms_model, "run checkpoint"
     fill = camera = None
-    if record.config.data.crop_fill:
+    if crop:
+        fill, camera = input_fill(model, record), "photo"
+        log(f"s3d-eval: {run_dir}: every view cropped as s3d-predict crops a photo, at the "
+            f"run's fill {fill:.3f}, with the K it assumes for a photo")
+        K = torch.as_tensor(input_intrinsics(model, record, fill), dtype=torch.float32)
+        test, val = (None if v is None else replace(v, K=K.expand(len(v), 3, 3).clone())
+                     for v in (_crop(test, fill, "kept"), _crop(val, fill, "kept")))
+    elif record.config.data.crop_fill:
         # The network never saw a view as rendered: crop as training did.
         fill, camera = record.config.data.crop_fill, "cropped"
         log(f"s3d-eval: {run_dir}: trained on crops; every view cropped at its fill {fill:.3f}, "
             "K mapped through the crop")
-    elif crop:
-        fill, camera = input_fill(model, record), "kept"
-        log(f"s3d-eval: {run_dir}: every view cropped as a photo, at the run's fill {fill:.3f}")
-    if fill is not None:
         test, val = _crop(test, fill, camera), _crop(val, fill, camera)
     return Subject(Path(run_dir), ckpt, record, model, info, same, test, val, meanshape,
                    ms_source, record.camera.distance, dev, fill, camera)
@@ -419,8 +423,8 @@ def _hull_numbers(sub: Subject, P, PV, thresholds, threshold) -> dict:
     """The single-view visual hull's IoU: the mean shape carved by each
     view's mask through the true camera (no network), at a threshold chosen
     on val as the network's is; not made of cropped views, whose masks the
-    true camera no longer projects onto (``--crop`` with K kept)."""
-    if sub.crop_camera == "kept":
+    true camera no longer projects onto (``--crop``: a photo's assumed K)."""
+    if sub.crop_camera == "photo":
         return {"visual_hull_iou": math.nan, "visual_hull_threshold": math.nan}
 
     def hull(views):
@@ -551,7 +555,8 @@ def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed)
         "view_selection": "s3d_model.data.choose_views(seed, model id)",
         "input": ("as rendered" if sub.crop_fill is None else
                   f"cropped as photos (s3d_data.crop, fill {sub.crop_fill:.3f}, K "
-                  f"{'kept' if sub.crop_camera == 'kept' else 'mapped through the crop'})"),
+                  + ("as s3d-predict assumes for a photo)" if sub.crop_camera == "photo"
+                     else "mapped through each crop)")),
         "crop_fill": sub.crop_fill,
         "crop_camera": sub.crop_camera,
         "n_instances": len(sub.test.model_ids), "n_views": int(len(P["iou"])),
@@ -797,7 +802,7 @@ def details_markdown(r):
              f"with seed {r['seed']}.")
     if r.get("crop_fill") is not None:
         why = ("no visual hull: the true camera does not project onto a crop"
-               if r.get("crop_camera", "kept") == "kept" else
+               if r.get("crop_camera", "photo") == "photo" else
                "the run trained on crops, so it is evaluated on crops")
         L.append(f"- Input: {r['input']}: every view cropped by its mask as s3d-predict crops "
                  f"a photo ({why}).")

@@ -226,6 +226,9 @@ def test_crop_fill_trains_on_crops_and_eval_and_predict_crop_as_it_did(mug_datas
                    pictures=False, log=lambda m: None)
     assert r["crop_fill"] == 0.8 and r["crop_camera"] == "cropped"
     assert r["visual_hull_iou"] == r["visual_hull_iou"]  # K' projects: the hull is measured
+    [r] = evaluate([tmp_path / "run"], [mug_dataset], tmp_path / "eval-photo", device="cpu",
+                   pictures=False, crop=True, log=lambda m: None)
+    assert r["crop_camera"] == "photo" and r["visual_hull_iou"] != r["visual_hull_iou"]
     p = load_predictor(tmp_path / "run", device="cpu")
     assert p.fill == 0.8 and p.K[0, 0] > p.record.camera.K()[0, 0]
 
