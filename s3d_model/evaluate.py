@@ -493,6 +493,7 @@ def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
         "pose_oracle_median_deg": oracle["median_deg"], "pose_oracle_acc_pi6": oracle["acc_pi6"],
         "pose_select": sub.model.cfg.pose_select,
         "pose_median_deg_by_choice": {k: v["median_deg"] for k, v in by.items()},
+        "pose_acc_pi6_by_choice": {k: v["acc_pi6"] for k, v in by.items()},
         "pose_wrong_frac": fails["wrong"], "pose_mirror_frac": fails["mirror"],
         "pose_flip_frac": fails["flip"],
         "constant_pose": {"azimuth_deg": c_az, "elevation_deg": c_el,
@@ -825,8 +826,9 @@ def details_markdown(r):
              f"{_f(r['pose_acc_pi6'], 2)}, mean {_f(r['pose_mean_deg'], 1)}°, azimuth "
              f"median error {_f(r['azimuth_median_deg'], 1)}°; best hypothesis (oracle) "
              f"{_f(r['pose_oracle_median_deg'], 1)}°; hypothesis chosen by "
-             f"{r['pose_select']} (Med-Err by each way: "
-             + ", ".join(f"{k} {_f(v, 1)}°" for k, v in r["pose_median_deg_by_choice"].items())
+             f"{r['pose_select']} (Med-Err / Acc π/6 by each way: "
+             + ", ".join(f"{k} {_f(v, 1)}° / {_f(r.get('pose_acc_pi6_by_choice', {}).get(k), 2)}"
+                         for k, v in r["pose_median_deg_by_choice"].items())
              + f"). Wrong (≥ 30°): {_f(100 * r['pose_wrong_frac'], 0)} % of views, of which "
              f"mirror az → −az {_f(100 * r['pose_mirror_frac'], 0)} %, front/back flip "
              f"{_f(100 * r['pose_flip_frac'], 0)} % (shares of all views). Constant pose "

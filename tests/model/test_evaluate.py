@@ -65,6 +65,10 @@ def test_report_has_the_protocols_numbers(report_dir, mug_dataset, smoke_run):
     assert rep["hausdorff_mm"] == pytest.approx(rep["hausdorff"] * 100.0)
     assert 0 <= rep["iou"] <= 1 and 0 <= rep["meanshape_iou"] <= 1
     assert 0 <= rep["pose_median_deg"] <= 180 and 0 <= rep["pose_acc_pi6"] <= 1
+    choice = rep["pose_select"]
+    assert rep["pose_median_deg_by_choice"][choice] == rep["pose_median_deg"]
+    assert rep["pose_acc_pi6_by_choice"][choice] == rep["pose_acc_pi6"]
+    assert rep["pose_acc_pi6_by_choice"].keys() == rep["pose_median_deg_by_choice"].keys()
     assert 0 < rep["hausdorff"] < 0.5
     md = (report_dir / "report.md").read_text()
     for s in ("Table 1", "Table 2", "Mean shape", "Constant pose", "Med-Err", "Acc π/6",
