@@ -165,12 +165,15 @@ def train_main(data_dir, out, config, steps, resume, device, seed, init, quiet, 
                    "framed as photos reach it. A run trained on crops ([data] crop_fill) is "
                    "evaluated on crops anyway, each with its exact K unless --crop.")
 @_device
+@click.option("--pose-select", type=click.Choice(["selector", "silhouette", "student"]),
+              default=None, help="Test-time pose choice instead of the run's [model] "
+                                 "pose_select (every choice's Med-Err is reported anyway).")
 @click.option("--no-pictures", is_flag=True, help="Skip the PNG pictures.")
 @_quiet_only_errors
 @click.version_option(package_name="s3d")
 @_clean_errors("s3d-eval", _eval_errors)
 def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, threshold, n_points,
-              crop, device, no_pictures, quiet):
+              crop, pose_select, device, no_pictures, quiet):
     """Evaluate trained runs (RUN_DIR of `s3d-train`) with the paper's protocol:
     voxel IoU at a threshold chosen on val, the mean-shape baseline, pose
     Med-Err and Acc pi/6, mean symmetric Hausdorff.  Writes report.json,
@@ -180,7 +183,7 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
     reports = evaluate(list(run_dirs), list(data), out, split=split, val_split=val_split,
                        views_per_instance=views, seed=seed, size_m=list(size_m) or None,
                        device=device, threshold=threshold, n_points=n_points,
-                       pictures=not no_pictures, crop=crop, log=log)
+                       pictures=not no_pictures, crop=crop, pose_select=pose_select, log=log)
     out_dir = out if out is not None else Path(run_dirs[0]) / "eval"
     for r in reports:
         mm = f", {r['hausdorff_mm']:.2f} mm" if r.get("hausdorff_mm") is not None else ""

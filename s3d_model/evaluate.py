@@ -289,6 +289,8 @@ class Subject:
     crop_fill: float | None = None
     """The fill every view was cropped at (:func:`s3d_model.data.crop_views`):
     with ``--crop``, or always for a run trained on crops; None as rendered."""
+    pose_select_given: bool = False
+    """The test-time pose choice came from ``--pose-select``, not the run."""
     crop_camera: str | None = None
     """``"photo"`` (``--crop``: every view given the K ``s3d-predict``
     assumes for a photo, :func:`input_intrinsics`) or ``"cropped"`` (a run
@@ -297,11 +299,18 @@ class Subject:
 
 
 def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
-                 device, log, crop=False) -> Subject:
+                 device, log, crop=False, pose_select=None) -> Subject:
     """Step 1, the checks: the run, its dataset and the views of both
-    splits, or an :class:`EvalError` saying what does not fit."""
+    splits, or an :class:`EvalError` saying what does not fit.
+    pose_select: the test-time pose choice instead of the run's ``[model]
+    pose_select`` (None: the run's)."""
     dev = device_of(device)
     ckpt, record, model = open_run(run_dir, dev)
+    if pose_select is not None:
+        if pose_select == "student" and not model.cfg.pose_student:
+            raise EvalError(f"--pose-select student: {run_dir} has no student head "
+                            "([model] pose_student = false)")
+        model.cfg = replace(model.cfg, pose_select=pose_select)
     try:
         info = dataset_info(dataset_for_run(data_dir, record.category), require_meanshape=False)
     except DataError as e:
@@ -354,7 +363,7 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
             "K mapped through the crop")
         test, val = _crop(test, fill, camera), _crop(val, fill, camera)
     return Subject(Path(run_dir), ckpt, record, model, info, same, test, val, meanshape,
-                   ms_source, record.camera.distance, dev, fill, camera)
+                   ms_source, record.camera.distance, dev, fill, pose_select is not None, camera)
 
 
 def predictions(sub: Subject, batch_size=64):
@@ -492,6 +501,7 @@ def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
                                                                   P["azimuth_gt"]))),
         "pose_oracle_median_deg": oracle["median_deg"], "pose_oracle_acc_pi6": oracle["acc_pi6"],
         "pose_select": sub.model.cfg.pose_select,
+        "pose_select_source": "--pose-select" if sub.pose_select_given else "the run's config",
         "pose_median_deg_by_choice": {k: v["median_deg"] for k, v in by.items()},
         "pose_acc_pi6_by_choice": {k: v["acc_pi6"] for k, v in by.items()},
         "pose_wrong_frac": fails["wrong"], "pose_mirror_frac": fails["mirror"],
@@ -569,7 +579,7 @@ def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed)
 def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_instance=2,
                  seed=0, size_m=None, device="auto", threshold=None,
                  thresholds=E.DEFAULT_THRESHOLDS, n_points=E.DEFAULT_POINTS, batch_size=64,
-                 crop=False, log=None):
+                 crop=False, pose_select=None, log=None):
     """Evaluate one run; returns (report dict, predictions, val predictions or None, extras).
 
     The report (``report.json``) holds at least ``iou``, ``iou_threshold``,
@@ -580,11 +590,13 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
       as ``iou_threshold_source = "fixed"``).
     crop: crop every view as a photo (:func:`s3d_model.data.crop_views` at the run's fill),
       the way ``s3d-predict`` feeds photos to the network.
+    pose_select: the test-time pose choice instead of the run's (``selector``,
+      ``silhouette``, ``student``; recorded as ``pose_select_source``).
     """
     log = log or (lambda msg: None)
     t0 = time.time()
     sub = open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
-                       device, log, crop)
+                       device, log, crop, pose_select)
     P, PV = predictions(sub, batch_size)
     shape = shape_numbers(sub, P, PV, threshold, thresholds, val_split)
     pose, el_range = pose_numbers(sub, P, PV, split, val_split)
@@ -918,7 +930,7 @@ def _write_all(stage, results, single, split, pictures):
 
 def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val",
              views_per_instance=2, seed=0, size_m=None, device="auto", threshold=None,
-             n_points=E.DEFAULT_POINTS, pictures=True, crop=False, log=None):
+             n_points=E.DEFAULT_POINTS, pictures=True, crop=False, pose_select=None, log=None):
     """Evaluate runs and write the report(s); returns the list of reports.
 
     data_dirs: one dataset (or a directory of datasets, chosen by each run's
@@ -953,7 +965,7 @@ def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val"
         report, P, PV, extras = evaluate_run(
             run, data, split=split, val_split=val_split, views_per_instance=views_per_instance,
             seed=seed, size_m=size, device=device, threshold=threshold, n_points=n_points,
-            crop=crop, log=log)
+            crop=crop, pose_select=pose_select, log=log)
         report["label"] = label
         results.append((report, P, PV, extras))
     single = len(results) == 1

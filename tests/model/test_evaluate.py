@@ -244,3 +244,15 @@ def test_crop_evaluates_views_as_predict_sees_photos(smoke_run, mug_dataset, tmp
     np.testing.assert_allclose(out["occupancy"], P["occupancy"][0], atol=1e-5)
     assert out["pose"]["azimuth_deg"] == pytest.approx(float(P["azimuth"][0]), abs=1e-3)
 
+
+
+def test_pose_select_overrides_the_runs_choice(smoke_run, mug_dataset, tmp_path):
+    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "st",
+                      "--pose-select", "student", "--device", "cpu", "--no-pictures")
+    assert code != 0 and "no student head" in text and "Traceback" not in text
+    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "sil",
+                      "--pose-select", "silhouette", "--device", "cpu", "--no-pictures")
+    assert code == 0, text
+    rep = json.loads((tmp_path / "sil" / "report.json").read_text())
+    assert rep["pose_select"] == "silhouette" and rep["pose_select_source"] == "--pose-select"
+    assert rep["pose_median_deg"] == rep["pose_median_deg_by_choice"]["silhouette"]
