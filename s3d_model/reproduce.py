@@ -69,10 +69,10 @@ METHODS: dict[str, Method] = {
     # The 3D-supervised reference: the same network, parameterised as the
     # self-supervised one (same residual, basis and decoder), trained on the
     # true voxels (BCE) and the true pose from the first step, so that the two
-    # rows differ in the loss alone.
+    # rows differ in the loss alone; the test-time pose choice is ours too (the
+    # re-projection beats its selector: docs/TRAINING.md, "3D-supervised pose").
     "voxels": Method("3D supervision (voxels + pose)", {
-        "supervision": "voxels", "pose_steps": 0, "stage2_encoder_lr_scale": 1.0,
-        "model": {"pose_select": "selector"}}, "main"),
+        "supervision": "voxels", "pose_steps": 0, "stage2_encoder_lr_scale": 1.0}, "main"),
     # The paper's ablations: one factor each.  Without the mean shape the decoder
     # predicts the whole grid (sigmoid) from a free residual; a bound or penalty
     # on its output would then mean something else, so both are off.

@@ -23,8 +23,9 @@ def test_each_method_changes_only_its_factor():
     cfgs = {m: method_config(base, m) for m in METHODS}
     assert cfgs["selfsup"].to_dict() == base.to_dict()
     assert cfgs["voxels"].supervision == "voxels" and cfgs["voxels"].pose_steps == 0
-    # The 3D-supervised row differs from ours in the loss alone: same network.
-    assert cfgs["voxels"].model == base.model.replace(pose_select="selector")
+    # The 3D-supervised row differs from ours in the loss alone: same network,
+    # same test-time pose choice.
+    assert cfgs["voxels"].model == base.model
     assert cfgs["voxels"].residual_l2 == base.residual_l2
     assert cfgs["voxels"].basis_prior == base.basis_prior
     tp, tp24 = cfgs["truepose"], cfgs["truepose-views24"]
