@@ -23,6 +23,8 @@ from pathlib import Path
 
 import click
 
+from .config import POSE_SELECT  # no torch behind it
+
 EXIT_USAGE = 2
 EXIT_COLLAPSE = 3
 EXIT_INTERRUPTED = 130
@@ -165,7 +167,7 @@ def train_main(data_dir, out, config, steps, resume, device, seed, init, quiet, 
                    "framed as photos reach it. A run trained on crops ([data] crop_fill) is "
                    "evaluated on crops anyway, each with its exact K unless --crop.")
 @_device
-@click.option("--pose-select", type=click.Choice(["selector", "silhouette", "student"]),
+@click.option("--pose-select", type=click.Choice(POSE_SELECT),
               default=None, help="Test-time pose choice instead of the run's [model] "
                                  "pose_select (every choice's Med-Err is reported anyway).")
 @click.option("--no-pictures", is_flag=True, help="Skip the PNG pictures.")

@@ -28,6 +28,10 @@ class ConfigError(SettingsError):
     """A configuration that cannot be used; the message names the key and why."""
 
 
+POSE_SELECT = ("selector", "silhouette", "student")
+"""The test-time pose choices (``[model] pose_select``, ``s3d-eval --pose-select``)."""
+
+
 class _Config(Settings):
     error = ConfigError
 
@@ -62,7 +66,7 @@ class ModelConfig(_Config):
     """A student head beside the M hypotheses (as DPC): one pose regressed
     from the code, trained to match the winning hypothesis of each training
     image (``student_weight``); ``pose_select = "student"`` uses it."""
-    pose_select: str = setting("selector", choices=("selector", "silhouette", "student"))
+    pose_select: str = setting("selector", choices=POSE_SELECT)
     """How the test-time pose is chosen among the M > 1 hypotheses (validation,
     prediction): ``selector``, the selector's logits (from the image alone);
     ``silhouette``, the hypothesis whose projection of a shape
@@ -290,7 +294,8 @@ class TrainConfig(_Config):
                     raise ConfigError(f'{key} = "meanshape" needs [model] shape_prior = '
                                       f'"meanshape", not "none"')
         if m.pose_select == "student" and not m.pose_student:
-            raise ConfigError('[model] pose_select = "student" needs [model] pose_student = true')
+            raise ConfigError('[model] pose_select = "student" needs [model] pose_student = true '
+                              '(the network has no student head)')
         if m.basis_size == 0 and not m.free_residual:
             raise ConfigError("[model] free_residual = false needs basis_size > 0 (else the "
                               "network has no shape output)")

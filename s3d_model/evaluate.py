@@ -55,6 +55,7 @@ from s3d_data.files import (DeviceError, atomic_write_npz, atomic_write_png, ato
                             resolve_device, staged_dir)
 
 from . import metrics as E
+from .config import ConfigError
 from . import viz
 from .data import (DataError, ViewSet, batches, crop_views, dataset_info, load_views,
                    resolve_dataset_dir)
@@ -307,10 +308,12 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
     dev = device_of(device)
     ckpt, record, model = open_run(run_dir, dev)
     if pose_select is not None:
-        if pose_select == "student" and not model.cfg.pose_student:
-            raise EvalError(f"--pose-select student: {run_dir} has no student head "
-                            "([model] pose_student = false)")
-        model.cfg = replace(model.cfg, pose_select=pose_select)
+        cfg = replace(model.cfg, pose_select=pose_select)
+        try:
+            record.config.replace(model=cfg).check()
+        except ConfigError as e:
+            raise EvalError(f"--pose-select {pose_select} does not fit {run_dir}: {e}") from None
+        model.cfg = cfg
     try:
         info = dataset_info(dataset_for_run(data_dir, record.category), require_meanshape=False)
     except DataError as e:
@@ -363,7 +366,8 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
             "K mapped through the crop")
         test, val = _crop(test, fill, camera), _crop(val, fill, camera)
     return Subject(Path(run_dir), ckpt, record, model, info, same, test, val, meanshape,
-                   ms_source, record.camera.distance, dev, fill, pose_select is not None, camera)
+                   ms_source, record.camera.distance, dev, fill,
+                   pose_select_given=pose_select is not None, crop_camera=camera)
 
 
 def predictions(sub: Subject, batch_size=64):
