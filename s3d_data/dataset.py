@@ -29,7 +29,6 @@ from .executors import make_executor
 from .files import atomic_write_bytes, file_sha256, package_versions
 from .meanshape import MEANSHAPE, MeanShapeAccumulator, write_meanshape
 from .pipeline import STAGES, split_of
-from .render import resolve_backend
 from .specs import RenderSpec, spec_from_dict
 
 PARTIAL = ".partial"
@@ -245,8 +244,7 @@ def render_dataset(spec: RenderSpec, out_dir, *, workers: int = 1, backend: str 
     rendered = rejected_now = 0
     backend_name = ""
     if todo:
-        backend_name = resolve_backend(backend)
-        runner = make_executor(executor, spec, backend_name, workers, address)
+        runner = make_executor(executor, spec, backend, workers, address)
         flat = [ref for sl in todo for ref in sl.items]
         bar = _progress(len(flat), spec.category, progress, initial=0)
         results = runner.map(flat)
@@ -260,6 +258,7 @@ def render_dataset(spec: RenderSpec, out_dir, *, workers: int = 1, backend: str 
                         stage_times[k] = stage_times.get(k, 0.0) + v
                     bar.update(1)
                 t = time.perf_counter()
+                backend_name = runner.backend
                 _finish_slot(dataset_dir, spec, sl, batch, backend_name, runner.gl_renderer)
                 stage_times["write"] += time.perf_counter() - t
                 rendered += sum(r.error is None for r in batch)
@@ -415,8 +414,14 @@ def finalize(dataset_dir: Path, records, resolution: int, fields: dict) -> dict:
     return manifest
 
 
+class _Bar(tqdm):
+    # No monitor thread: a process with only its main thread can fork its
+    # render workers (executors._context).
+    monitor_interval = 0
+
+
 def _progress(total, desc, enabled, initial=0):
-    return tqdm(total=total, initial=initial, desc=desc, unit="model", disable=not enabled,
+    return _Bar(total=total, initial=initial, desc=desc, unit="model", disable=not enabled,
                 dynamic_ncols=True, file=sys.stderr)
 
 

@@ -16,12 +16,14 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import sys
+import threading
 import time
 from collections import deque
 from multiprocessing.connection import wait
 
 from .pipeline import ModelResult, process_model, split_of
-from .render import Renderer, RenderError
+from .render import Renderer, RenderError, backend_candidates, no_backend_error, resolve_backend
 from .specs import spec_from_dict
 
 # Models handed out ahead of the oldest unfinished one, per worker: bounds the
@@ -45,7 +47,7 @@ def _worker_main(conn, spec_dict, backend):
     except Exception as e:  # reported to the parent, which stops the run
         conn.send(("init-error", f"{type(e).__name__}: {e}"))
         return
-    conn.send(("ready", renderer.gl_renderer))
+    conn.send(("ready", backend, renderer.gl_renderer))
     while True:
         try:
             msg = conn.recv()
@@ -80,9 +82,13 @@ def _thread_limits():
 
 
 def _context():
-    """Workers start from a fork server that has imported the pipeline's
-    modules once, instead of each importing them for seconds; GL is not
-    among them, so each worker still binds its own platform."""
+    """How workers start.  Forked from this process where that is safe (it
+    has bound no GL platform and runs no other thread): they start with the
+    pipeline imported, at no cost.  Else from a fork server that has imported
+    the pipeline's modules once (about a second), GL not among them, so each
+    worker still binds its own platform."""
+    if "OpenGL" not in sys.modules and threading.active_count() == 1:
+        return mp.get_context("fork")
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(["s3d_data.pipeline"])
     return ctx
@@ -107,11 +113,58 @@ class _Worker:
 
 
 class LocalExecutor:
-    """``workers`` processes on this machine, each with one GL context."""
+    """``workers`` processes on this machine, each with one GL context.
+
+    backend ``auto`` is resolved by the workers themselves: they start on
+    the first of :func:`s3d_data.render.backend_candidates` and, if none of
+    them gets a context, all start again on the next; no probe process.
+    ``backend`` holds the name in use once a worker is ready."""
 
     def __init__(self, spec, backend: str, workers: int = 1):
-        self.spec, self.backend, self.n = spec, backend, max(1, int(workers))
+        self.spec, self.n = spec, max(1, int(workers))
+        self.candidates = backend_candidates(backend)
+        self.backend = self.candidates[0] if len(self.candidates) == 1 else None
         self.gl_renderer = None
+
+    def _start(self, spec_dict, count):
+        """Workers on the first candidate backend that starts; raises
+        RenderError when none does."""
+        reasons = []
+        for name in self.candidates:
+            ctx = _context()
+            workers = [_Worker(ctx, spec_dict, name) for _ in range(count)]
+            why = self._wait_ready(workers)
+            if why is None:
+                self.backend = name
+                return workers
+            for w in workers:
+                w.kill()
+            reasons.append(f"{name}: {why}")
+        if len(self.candidates) == 1:
+            raise RenderError(f"a render worker could not start: {reasons[0].split(': ', 1)[1]}")
+        raise no_backend_error(reasons)
+
+    def _wait_ready(self, workers, timeout: float = 120.0):
+        """None once one worker has its GL context, else why none could."""
+        end = time.monotonic() + timeout
+        while True:
+            if time.monotonic() > end:
+                return f"no worker had a GL context within {timeout:.0f} s"
+            for w in workers:
+                try:
+                    if not w.conn.poll(0.05):
+                        if w.proc.is_alive():
+                            continue
+                        if not w.conn.poll():
+                            return f"the worker died while starting GL (exit code {w.proc.exitcode})"
+                    msg = w.conn.recv()
+                except (EOFError, OSError):
+                    return f"the worker died while starting GL (exit code {w.proc.exitcode})"
+                if msg[0] == "ready":
+                    w.ready = True
+                    self.gl_renderer = msg[2]
+                    return None
+                return msg[1]
 
     def map(self, refs):
         """Yield a ModelResult per ref, in the order of ``refs``."""
@@ -119,9 +172,8 @@ class LocalExecutor:
         if not refs:
             return
         spec_dict = self.spec.to_dict()
-        ctx = _context()
         limit = self.spec.source.time_limit_s
-        workers = [_Worker(ctx, spec_dict, self.backend) for _ in range(min(self.n, len(refs)))]
+        workers = self._start(spec_dict, min(self.n, len(refs)))
         todo = deque(enumerate(refs))
         done, next_out = {}, 0
         try:
@@ -140,7 +192,6 @@ class LocalExecutor:
                             msg = ("died",)
                         if msg[0] == "ready":
                             w.ready = True
-                            self.gl_renderer = msg[1]
                         elif msg[0] == "result":
                             done[msg[1]] = msg[2]
                             w.task = None
@@ -148,11 +199,11 @@ class LocalExecutor:
                             raise RenderError(f"a render worker could not start: {msg[1]}")
                         else:
                             workers[workers.index(w)] = self._replace(
-                                ctx, spec_dict, w, done, "worker process died "
+                                spec_dict, w, done, "worker process died "
                                 f"(exit code {w.proc.exitcode}) while processing this model")
                     elif w.task is not None and time.monotonic() - w.started > limit:
                         workers[workers.index(w)] = self._replace(
-                            ctx, spec_dict, w, done, f"took longer than the time limit of {limit:g} s")
+                            spec_dict, w, done, f"took longer than the time limit of {limit:g} s")
                 while next_out in done:
                     yield done.pop(next_out)
                     next_out += 1
@@ -166,7 +217,7 @@ class LocalExecutor:
                 w.proc.join(2)
                 w.kill()
 
-    def _replace(self, ctx, spec_dict, w, done, reason):
+    def _replace(self, spec_dict, w, done, reason):
         if w.task is not None:
             index, ref = w.task
             done[index] = _timeout_result(ref, self.spec, reason)
@@ -174,7 +225,7 @@ class LocalExecutor:
             w.kill()
             raise RenderError(f"a render worker died while starting GL (exit code {w.proc.exitcode})")
         w.kill()
-        return _Worker(ctx, spec_dict, self.backend)
+        return _Worker(_context(), spec_dict, self.backend)
 
 
 class RayExecutor:
@@ -188,7 +239,9 @@ class RayExecutor:
             raise RenderError("the Ray executor needs Ray: pip install 's3d[cluster]' "
                               "(or pip install ray)") from None
         self.ray = ray
-        self.spec, self.backend, self.n, self.address = spec, backend, max(1, int(workers)), address
+        # Probed here, as the actors cannot fall back one by one.
+        self.spec, self.n, self.address = spec, max(1, int(workers)), address
+        self.backend = resolve_backend(backend)
         self.gl_renderer = None
 
     def _actor_class(self):

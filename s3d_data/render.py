@@ -59,27 +59,37 @@ def probe_backend(backend: str, timeout: float = 120.0):
     return False, lines[-1] if lines else f"exit status {proc.returncode}"
 
 
-def resolve_backend(requested: str = "auto") -> str:
-    """Name of the backend to use, without touching this process's GL.
-
-    requested: ``egl``, ``osmesa`` or ``auto`` (honours an existing
-    ``PYOPENGL_PLATFORM``, else probes EGL, then OSMesa, in child processes).
-    """
+def backend_candidates(requested: str = "auto") -> tuple:
+    """The backends to try, in order: ``egl`` or ``osmesa`` alone, or for
+    ``auto`` an existing ``PYOPENGL_PLATFORM`` alone, else EGL then OSMesa."""
     if requested not in BACKENDS + ("auto",):
         raise RenderError(f"unknown backend {requested!r}; choose egl, osmesa or auto")
     if requested != "auto":
-        return requested
+        return (requested,)
     current = os.environ.get("PYOPENGL_PLATFORM")
-    if current in BACKENDS:
-        return current
+    return (current,) if current in BACKENDS else BACKENDS
+
+
+def no_backend_error(reasons) -> RenderError:
+    """The error for a run where every candidate failed; reasons: ``name: why``."""
+    return RenderError("no offscreen GL backend works here (" + "; ".join(reasons) +
+                       f"). Install {GL_PACKAGES}, then run `s3d-data doctor`.")
+
+
+def resolve_backend(requested: str = "auto") -> str:
+    """Name of the backend to use, without touching this process's GL: the
+    first of :func:`backend_candidates` that a probe in a child process
+    starts (no probe when there is one candidate)."""
+    candidates = backend_candidates(requested)
+    if len(candidates) == 1:
+        return candidates[0]
     reasons = []
-    for name in BACKENDS:
+    for name in candidates:
         ok, msg = probe_backend(name)
         if ok:
             return name
         reasons.append(f"{name}: {msg}")
-    raise RenderError("no offscreen GL backend works here (" + "; ".join(reasons) +
-                      f"). Install {GL_PACKAGES}, then run `s3d-data doctor`.")
+    raise no_backend_error(reasons)
 
 
 def choose_backend(requested: str = "auto") -> str:

@@ -3,6 +3,7 @@
 import hashlib
 import io
 import json
+import os
 import subprocess
 import sys
 import tarfile
@@ -23,9 +24,10 @@ SPEC = (ROOT / "render_specs" / "mug.toml").read_text()
 pytestmark = pytest.mark.gl
 
 
-def s3d_data(*args, check=None):
+def s3d_data(*args, check=None, env=None):
     proc = subprocess.run([sys.executable, "-m", "s3d_data.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=900)
+                          capture_output=True, text=True, timeout=900,
+                          env=None if env is None else {**os.environ, **env})
     if check is not None and proc.returncode != check:
         raise AssertionError(f"exit {proc.returncode}, wanted {check}\n{proc.stdout}\n{proc.stderr}")
     return proc
@@ -153,6 +155,75 @@ def test_workers_give_identical_bytes(tmp_path):
     assert a["shards"] == b["shards"]
     for e in a["shards"]:
         assert (tmp_path / "w1/mug" / e["path"]).read_bytes() == (tmp_path / "w2/mug" / e["path"]).read_bytes()
+
+
+_START_METHOD = """
+import sys, threading, time
+from s3d_data.executors import _context
+print(_context().get_start_method())
+if sys.argv[1] == "thread":
+    threading.Thread(target=time.sleep, args=(2,), daemon=True).start()
+else:
+    import os; os.environ["PYOPENGL_PLATFORM"] = "osmesa"; import OpenGL
+print(_context().get_start_method())
+"""
+
+
+@pytest.mark.parametrize("reason", ["thread", "gl"])
+def test_workers_fork_only_when_safe(reason):
+    """A fresh process forks its workers; one with another thread or a bound
+    GL platform starts them from the fork server."""
+    out = subprocess.run([sys.executable, "-c", _START_METHOD, reason], capture_output=True,
+                         text=True, timeout=120, check=True).stdout.split()
+    assert out == ["fork", "forkserver"]
+
+
+_BOUND_GL_RENDER = """
+import os, sys
+from s3d_data import dataset
+from s3d_data.pipeline import resolve_spec
+from s3d_data.specs import load_spec
+if __name__ == "__main__":
+    os.environ["PYOPENGL_PLATFORM"] = "osmesa"
+    import OpenGL.GL  # this process has bound a platform: workers must not inherit it
+    dataset.render_dataset(resolve_spec(load_spec(sys.argv[1])), sys.argv[2], workers=2,
+                           backend=sys.argv[3], progress=False)
+"""
+
+
+def test_render_from_a_process_with_gl_bound(tmp_path):
+    """Workers started from the fork server (this process has GL bound) give
+    the bytes the command line's forked workers give."""
+    spec = small_spec(tmp_path, count=4, per_shard=2, seed=3)
+    first = s3d_data("render", spec, "--out", tmp_path / "cli", "--workers", 2, "--quiet", check=0)
+    backend = shards.read_manifest(tmp_path / "cli/mug")["backend"]
+    script = tmp_path / "bound.py"
+    script.write_text(_BOUND_GL_RENDER)
+    proc = subprocess.run([sys.executable, str(script), str(spec), str(tmp_path / "lib"), backend],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr + first.stderr
+    a = shards.read_manifest(tmp_path / "cli/mug")
+    b = shards.read_manifest(tmp_path / "lib/mug")
+    assert b["backend"] == backend and a["shards"] == b["shards"]
+
+
+def test_auto_backend_falls_back_in_the_workers(tmp_path):
+    """``--backend auto`` with no working EGL (no EGL vendor library) renders
+    on OSMesa with no probe process; ``--backend egl`` then fails cleanly."""
+    spec = small_spec(tmp_path, count=2, per_shard=8)
+    no_egl = {"__EGL_VENDOR_LIBRARY_FILENAMES": str(tmp_path / "none.json")}
+    proc = s3d_data("render", spec, "--out", tmp_path / "auto", "--quiet", env=no_egl)
+    if proc.returncode != 0 and "no offscreen GL backend" in proc.stderr:
+        skip_or_fail(proc.stderr)
+    assert proc.returncode == 0, proc.stderr
+    backend = shards.read_manifest(tmp_path / "auto/mug")["backend"]
+    if backend == "egl":
+        pytest.skip("EGL here does not use glvnd's vendor files: cannot switch it off")
+    assert backend == "osmesa"
+    proc = s3d_data("render", spec, "--out", tmp_path / "egl", "--backend", "egl", "--quiet",
+                    env=no_egl, check=2)
+    assert "could not start" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "egl/mug/manifest.json").exists()
 
 
 def test_osmesa_backend_end_to_end(tmp_path):
