@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import signal
 import sys
 import threading
 import time
@@ -41,6 +42,9 @@ def _timeout_result(ref, spec, reason):
 
 def _worker_main(conn, spec_dict, backend):
     """Worker process: start GL, then process refs until told to stop."""
+    # Ctrl-C reaches the whole process group: the parent stops the run and
+    # then these workers, which would otherwise each print a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         spec = spec_from_dict(spec_dict)
         renderer = Renderer(spec.image.size, spec.image.supersample, backend)

@@ -69,6 +69,32 @@ def test_sigkill_then_resume_is_byte_identical(reference, tmp_path):
     assert tree_bytes(out / "mug") == tree_bytes(ref_ds)
 
 
+def test_ctrl_c_stops_workers_cleanly_then_resume_is_byte_identical(reference, tmp_path):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it):
+    exit 130 with one line, no worker traceback, no process left behind."""
+    spec, ref_ds = reference
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "s3d_data.cli", "render", str(spec), "--out", str(out),
+           "--quiet", "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    partial = out / "mug" / ".partial"
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(partial.glob("*.tar.json"))) < 1:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err, err
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)  # no worker outlived the run
+    s3d_data("render", spec, "--out", out, "--quiet", check=0)
+    assert tree_bytes(out / "mug") == tree_bytes(ref_ds)
+
+
 def test_parts_then_merge_equal_single_run(reference, tmp_path):
     spec, ref_ds = reference
     p1 = s3d_data("render", spec, "--out", tmp_path / "p1", "--part", "1/2", "--quiet", check=0)
