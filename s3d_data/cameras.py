@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import hashlib
 
+import math
+
 import numpy as np
 
 
@@ -72,6 +74,20 @@ def extrinsics(azimuth_deg, elevation_deg, distance):
     R = rotation_from_angles(azimuth_deg, elevation_deg)
     t = -R @ camera_center(azimuth_deg, elevation_deg, distance)
     return R, t
+
+
+def view_radius(distance, fov_deg):
+    """Radius (object units) of the largest sphere about the object's centre
+    that every view at ``distance`` with full field of view ``fov_deg``
+    (degrees) sees whole: d sin(fov / 2).  A point inside it is within fov/2
+    of the optical axis, so inside the image's inscribed circle."""
+    return float(distance) * math.sin(math.radians(fov_deg) / 2.0)
+
+
+def fov_for_radius(distance, radius):
+    """The smallest full field of view (degrees) whose :func:`view_radius` at
+    ``distance`` is ``radius`` (radius < distance)."""
+    return 2.0 * math.degrees(math.asin(min(1.0, radius / float(distance))))
 
 
 def intrinsics(image_size, fov_deg):

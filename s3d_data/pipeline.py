@@ -6,6 +6,7 @@ the results into shards, mean shape and manifest."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -129,8 +130,17 @@ def render_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> 
     res.times["load"] = time.perf_counter() - t - res.times["repair"]
     out.info = info
 
-    t = time.perf_counter()
     c, img, light = spec.camera, spec.image, spec.lighting
+    reach = float(np.sqrt((out.mesh.vertices ** 2).sum(1).max()))
+    seen = cameras.view_radius(c.distance, c.fov_deg)
+    if reach > seen:
+        res.error = (f"reaches {reach:.3f} from its centre, beyond the {seen:.3f} that every view "
+                     f"sees at [camera] fov_deg = {c.fov_deg:g}, distance = {c.distance:g}: its "
+                     f"masks would be clipped; fov_deg >= "
+                     f"{math.ceil(10 * cameras.fov_for_radius(c.distance, reach)) / 10:g} keeps it")
+        res.file = ref.path
+        return out
+    t = time.perf_counter()
     out.cameras = azs, els, K, Rs, ts = view_cameras(spec, ref.model_id)
     rgb, mask, depth = renderer.render_images(
         out.mesh, K, Rs, ts, background=img.background, ambient=light.ambient,

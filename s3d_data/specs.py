@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from .cameras import fov_for_radius, view_radius
 from .settings import Settings, SettingsError, setting, table
 
 class SpecError(SettingsError):
@@ -97,7 +98,11 @@ class CameraSpec(_Spec):
     """Camera distance ``d`` from the object's centre, object units (the
     object fits in [-0.5, 0.5]^3)."""
     fov_deg: float = setting(52.0, 1.0, 170.0)
-    """Full field of view of the stored image, degrees (square pixels)."""
+    """Full field of view of the stored image, degrees (square pixels).  The
+    default sees the whole object cube [-0.5, 0.5]^3 from every view at
+    distance 2 (51.3 degrees are enough); a smaller one makes the objects fill
+    more of the image, and a model that reaches beyond what every view sees
+    (:func:`s3d_data.cameras.view_radius`) is rejected with the fov it needs."""
     n_views: int = setting(24, 1, 360)
     """Views per model; view v has azimuth ``v * azimuth_step_deg``."""
     azimuth_step_deg: float = setting(15.0, 0.0, 360.0)
@@ -200,14 +205,15 @@ class RenderSpec(_Spec):
         if c.elevation_min_deg > c.elevation_max_deg:
             raise SpecError(f"[camera] elevation_min_deg = {c.elevation_min_deg} is above "
                             f"elevation_max_deg = {c.elevation_max_deg}")
-        # The whole object cube must stay in view from every direction, else masks
-        # are clipped and no longer silhouettes of the whole object.
+        # Every normalised model (longest side 1) reaches at least 0.5 from its
+        # centre; each model's own reach is checked when it is rendered.
         radius = math.sqrt(3) / 2
-        need = 2 * math.degrees(math.asin(min(1.0, radius / c.distance)))
-        if c.distance <= radius or c.fov_deg < need:
+        if c.distance <= radius or view_radius(c.distance, c.fov_deg) < 0.5:
             raise SpecError(
-                f"[camera] fov_deg = {c.fov_deg:g} at distance = {c.distance:g} clips the object "
-                f"cube [-0.5, 0.5]^3; need fov_deg >= {need:.2f} (or a larger distance)")
+                f"[camera] fov_deg = {c.fov_deg:g} at distance = {c.distance:g} cannot see a "
+                f"whole model (longest side 1, so at least 0.5 from its centre); need fov_deg "
+                f">= {fov_for_radius(c.distance, 0.5):.2f} (the whole cube [-0.5, 0.5]^3: "
+                f"{fov_for_radius(c.distance, radius):.2f}) or a larger distance")
         if c.znear >= c.distance - radius:
             raise SpecError(f"[camera] znear = {c.znear:g} cuts into the object cube; "
                             f"it must be below distance - 0.866 = {c.distance - radius:.3f}")

@@ -30,7 +30,8 @@ def _write(tmp_path, text):
     ('[image]\nbackground = [1, 1]\n', r"\[image\] background = \[1, 1\]: expected a list of 3"),
     ('[image]\nbackground = [1, 2, 1]\n', r"background\[1\] = 2.0 is out of range"),
     ('[splits]\ntrain = 0.9\n', r"train \+ val \+ test = 1.1"),
-    ('[camera]\nfov_deg = 30\n', r"fov_deg = 30 at distance = 2 clips the object cube .*; need fov_deg >= 51.32"),
+    ('[camera]\nfov_deg = 28\n', r"fov_deg = 28 at distance = 2 cannot see a whole model .*need fov_deg >= 28.96 "
+                                 r"\(the whole cube \[-0.5, 0.5\]\^3: 51.32\)"),
     ('[camera]\nelevation_min_deg = 50\n', r"elevation_min_deg = 50.0 is above"),
     ('[source]\ntype = "shapenet"\n', r"\[source\] type = 'shapenet': allowed values are 'procedural'"),
     ('camera = 3\n', r"\[camera\]: expected a table, got 3"),
@@ -56,3 +57,37 @@ def test_defaults_roundtrip_and_digest():
     assert spec.digest() != RenderSpec().digest()
     with pytest.raises(Exception):
         spec.seed = 3  # frozen
+
+
+
+class _Rendered(Exception):
+    """Raised by the stub renderer: the model passed the reach check."""
+
+
+class _StubRenderer:
+    def render_images(self, *args, **kwargs):
+        raise _Rendered
+
+
+def test_a_narrow_fov_loads_and_rejects_only_the_models_it_clips(monkeypatch):
+    """fov 30 at d = 2 sees radius 0.518 about the centre: a model that reaches
+    farther is rejected before any GL work, with the fov that keeps it."""
+    import trimesh
+    from s3d_data import cameras, pipeline
+    from s3d_data.sources import MeshRef
+
+    spec = spec_from_dict({"category": "box", "camera": {"fov_deg": 30.0}})
+    assert cameras.view_radius(2.0, 30.0) == pytest.approx(0.5176, abs=1e-4)
+    assert cameras.fov_for_radius(2.0, cameras.view_radius(2.0, 30.0)) == pytest.approx(30.0)
+    ref = MeshRef("m0", "box", "folder", path="box.obj")
+    # longest side 1 after normalisation: reaches 0.505, then 0.714
+    monkeypatch.setattr(pipeline.meshes, "load",
+                        lambda ref, spec: (trimesh.creation.box((1.0, 0.1, 0.1)), {}))
+    with pytest.raises(_Rendered):
+        pipeline.render_model(ref, spec, _StubRenderer())
+    monkeypatch.setattr(pipeline.meshes, "load",
+                        lambda ref, spec: (trimesh.creation.box((1.0, 1.0, 0.2)), {}))
+    out = pipeline.render_model(ref, spec, _StubRenderer())
+    assert out.result.error.startswith("reaches 0.714 from its centre, beyond the 0.518")
+    assert out.result.error.endswith("fov_deg >= 41.9 keeps it")
+    assert out.result.file == "box.obj" and out.images == ()
