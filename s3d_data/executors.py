@@ -31,7 +31,9 @@ from .specs import spec_from_dict
 # results held back for ordering.
 _AHEAD = 4
 # Each worker process is one compute thread of the run: BLAS and OpenMP
-# pools of their own would only contend with the other workers.
+# pools of their own would only contend with the other workers.  Forked
+# workers keep the pools of the libraries their parent loaded (measured in
+# docs/BENCHMARKS.md: no difference on the render path).
 _THREAD_LIMITS = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
