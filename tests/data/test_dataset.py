@@ -47,18 +47,26 @@ def test_plan_and_parts_cover_every_model_once():
             parse_part(bad)
 
 
+def _render_until(spec, out, slots):
+    """``s3d-data render --workers 2`` in its own process group (SIGINT at its
+    default, as in a terminal), returned once ``slots`` slots are finished."""
+    cmd = [sys.executable, "-m", "s3d_data.cli", "render", str(spec), "--out", str(out),
+           "--quiet", "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    partial = out / "mug" / ".partial"
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(partial.glob("*.tar.json"))) < slots:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be stopped"
+    return proc, partial
+
+
 def test_sigkill_then_resume_is_byte_identical(reference, tmp_path):
     spec, ref_ds = reference
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "s3d_data.cli", "render", str(spec), "--out", str(out),
-           "--quiet", "--workers", "2"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)
-    partial = out / "mug" / ".partial"
-    deadline = time.time() + 300
-    while time.time() < deadline and len(list(partial.glob("*.tar.json"))) < 2:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run ended before it could be killed"
+    proc, partial = _render_until(spec, out, 2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done_before = len(list(partial.glob("*.tar.json")))
@@ -74,16 +82,7 @@ def test_ctrl_c_stops_workers_cleanly_then_resume_is_byte_identical(reference, t
     exit 130 with one line, no worker traceback, no process left behind."""
     spec, ref_ds = reference
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "s3d_data.cli", "render", str(spec), "--out", str(out),
-           "--quiet", "--workers", "2"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    partial = out / "mug" / ".partial"
-    deadline = time.time() + 300
-    while time.time() < deadline and len(list(partial.glob("*.tar.json"))) < 1:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc, _ = _render_until(spec, out, 1)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
