@@ -4,9 +4,11 @@ writing everything (images, masks, depth, voxels, the agreement check,
 shards, manifest), in the same run.
 
     .venv/bin/python bench/blender.py [--models 30] [--workers 2] [--samples 16]
-                                      [--blender blender] [--backend egl] [--keep]
+                                      [--blender blender] [--backend auto]
+                                      [--repeats 1] [--keep]
 
-Both sides are timed as whole commands (start-up included):
+Both sides are timed as whole commands (start-up included), in turn,
+--repeats times (each pair's ratio, and their median):
 - ours: ``s3d-data render render_specs/mug.toml --limit N --workers W``;
 - Blender: ``blender -b --factory-startup -P bench/blender.py -- JOB``, which
   imports the N prepared meshes (the procedural mugs, normalised as ours,
@@ -98,6 +100,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--models", type=int, default=30)
     ap.add_argument("--workers", type=int, default=2, help="workers of ours")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="pairs of runs, ours then Blender in turn (the median ratio is printed)")
     ap.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
     ap.add_argument("--blender", default="blender", help="the Blender executable")
     ap.add_argument("--backend", default="auto", help="GL backend of ours")
@@ -151,26 +155,37 @@ def main():
             raise RuntimeError(f"{cmd[0]} failed: {(proc.stderr or proc.stdout)[-2000:]}")
         return time.perf_counter() - t
 
-    ours_cmd = [str(Path(sys.executable).with_name("s3d-data")), "render", str(spec_path),
-                "--out", str(work / "ours"), "--limit", str(args.models), "--workers", str(args.workers),
-                "--backend", args.backend, "--quiet"]
-    if not Path(ours_cmd[0]).exists():
-        ours_cmd = [sys.executable, "-m", "s3d_data.cli"] + ours_cmd[1:]
+    def ours_cmd(k):
+        cmd = [str(Path(sys.executable).with_name("s3d-data")), "render", str(spec_path),
+               "--out", str(work / f"ours{k}"), "--limit", str(args.models), "--workers",
+               str(args.workers), "--backend", args.backend, "--quiet"]
+        if not Path(cmd[0]).exists():
+            cmd = [sys.executable, "-m", "s3d_data.cli"] + cmd[1:]
+        return cmd
+
     env = dict(os.environ, PYTHONPATH=str(root))
-    t_ours = timed(ours_cmd, env=env)
-    t_blender = timed([blender, "-b", "--factory-startup", "-P", __file__, "--", str(job_path)])
+    pairs = []  # (ours, Blender) seconds, run in turn so a drifting machine moves both
+    for k in range(args.repeats):
+        t_ours = timed(ours_cmd(k), env=env)
+        t_blender = timed([blender, "-b", "--factory-startup", "-P", __file__, "--", str(job_path)])
+        pairs.append((t_ours, t_blender))
     written = len(list(work.glob("*_??.png")))
     views = sum(len(m["views"]) for m in models)
     if written != views:
         raise RuntimeError(f"Blender wrote {written} of {views} images")
     print(f"# {len(models)} procedural mugs x {views // len(models)} views, {os.cpu_count()} CPUs "
           f"({cpu_model()}), {version}, load average {os.getloadavg()[0]:.2f} at the end")
-    print("| renderer | writes | seconds | views/s | vs Blender |")
-    print("|---|---|---|---|---|")
-    print(f"| Blender Cycles, {args.samples} samples | RGBA PNG | {t_blender:.1f} | "
-          f"{views / t_blender:.1f} | 1.00 |")
-    print(f"| s3d-data render, {args.workers} workers | everything | {t_ours:.1f} | "
-          f"{views / t_ours:.1f} | {t_blender / t_ours:.2f} |")
+    print("| run | renderer | writes | seconds | views/s | vs Blender |")
+    print("|---|---|---|---|---|---|")
+    for k, (t_ours, t_blender) in enumerate(pairs, 1):
+        print(f"| {k} | Blender Cycles, {args.samples} samples | RGBA PNG | {t_blender:.1f} | "
+              f"{views / t_blender:.1f} | 1.00 |")
+        print(f"| {k} | s3d-data render, {args.workers} workers | everything | {t_ours:.1f} | "
+              f"{views / t_ours:.1f} | {t_blender / t_ours:.2f} |")
+    if len(pairs) > 1:
+        ratios = sorted(b / o for o, b in pairs)
+        print(f"\nvs Blender, {len(pairs)} pairs: median {float(np.median(ratios)):.2f}, "
+              f"min {ratios[0]:.2f}, max {ratios[-1]:.2f}")
     if args.keep:
         print(f"images and datasets kept in {work}")
     else:
