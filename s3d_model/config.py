@@ -345,7 +345,10 @@ PRESETS: dict[str, dict] = {
                   "basis_size": 32, "free_residual": False, "pose_select": "silhouette"},
         "data": {"batch_size": 32, "silhouette_size": 32, "depth_samples": 32,
                  "hypothesis_size": 32, "hypothesis_depth_samples": 16,
-                 "val_views_per_instance": 2, "val_models": 64},
+                 "val_views_per_instance": 2, "val_models": 64,
+                 # the mean shape judges the hypotheses: a V bent to a wrong
+                 # pose cannot win it (pose better on all three categories)
+                 "hypothesis_shape": "meanshape"},
     },
     # The paper's recipe as the authors' released inference code
     # (mees/self-supervised-3D, ss3d/imageTo3D.py) builds it: FC 1024/1024/512

@@ -75,11 +75,13 @@ METHODS: dict[str, Method] = {
         "supervision": "voxels", "pose_steps": 0, "stage2_encoder_lr_scale": 1.0}, "main"),
     # The paper's ablations: one factor each.  Without the mean shape the decoder
     # predicts the whole grid (sigmoid) from a free residual; a bound or penalty
-    # on its output would then mean something else, so both are off.
+    # on its output would then mean something else, so both are off, and the
+    # hypotheses are judged by the predicted V, there being no mean shape.
     "no-meanshape": Method("Ours w/o mean shape", {
         "residual_l2": 0.0, "basis_prior": 0.0,
         "model": {"shape_prior": "none", "residual_bound": 0.0, "basis_size": 0,
-                  "free_residual": True}}, "ablation"),
+                  "free_residual": True},
+        "data": {"hypothesis_shape": "predicted"}}, "ablation"),
     "no-pose-first": Method("Ours w/o pose-first stage", {"pose_steps": 0}, "ablation"),
     "views24": Method("Ours, 24 views per instance", {"data": {"views_per_instance": 24}},
                       "ablation"),

@@ -118,13 +118,15 @@ def test_example_configs_ship_with_the_package(name):
 def test_no_mean_shape_refuses_what_would_project_it(key):
     section, name = key.split(".")
     # Without the mean shape there is no basis about it: a free residual.
+    # (The cpu preset judges its hypotheses by the mean shape: set back here.)
     free = {"shape_prior": "none", "basis_size": 0, "free_residual": True}
-    cfg = {"base": "cpu", "basis_prior": 0.0, "model": dict(free)}
-    cfg.setdefault(section, {})[name] = "meanshape"
+    cfg = {"base": "cpu", "basis_prior": 0.0, "model": dict(free),
+           "data": {"hypothesis_shape": "predicted"}}
+    cfg[section][name] = "meanshape"
     with pytest.raises(ConfigError, match=rf'\[{section}\] {name} = "meanshape" needs'):
         config_from_dict(cfg)
-    assert config_from_dict({"base": "cpu", "basis_prior": 0.0,
-                             "model": free}).model.shape_prior == "none"
+    assert config_from_dict({"base": "cpu", "basis_prior": 0.0, "model": free,
+                             "data": {"hypothesis_shape": "predicted"}}).model.shape_prior == "none"
 
 
 def test_crop_fill_is_off_or_a_fill(tmp_path):
