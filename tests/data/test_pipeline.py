@@ -25,9 +25,11 @@ pytestmark = pytest.mark.gl
 
 
 def s3d_data(*args, check=None, env=None):
+    """Run the CLI; env: variables to set (None: to unset) over this process's."""
     proc = subprocess.run([sys.executable, "-m", "s3d_data.cli", *map(str, args)],
                           capture_output=True, text=True, timeout=900,
-                          env=None if env is None else {**os.environ, **env})
+                          env=None if env is None else {
+                              k: v for k, v in {**os.environ, **env}.items() if v is not None})
     if check is not None and proc.returncode != check:
         raise AssertionError(f"exit {proc.returncode}, wanted {check}\n{proc.stdout}\n{proc.stderr}")
     return proc
@@ -211,7 +213,10 @@ def test_auto_backend_falls_back_in_the_workers(tmp_path):
     """``--backend auto`` with no working EGL (no EGL vendor library) renders
     on OSMesa with no probe process; ``--backend egl`` then fails cleanly."""
     spec = small_spec(tmp_path, count=2, per_shard=8)
-    no_egl = {"__EGL_VENDOR_LIBRARY_FILENAMES": str(tmp_path / "none.json")}
+    # (an earlier test in this process may have fixed PYOPENGL_PLATFORM, which
+    # auto would honour)
+    no_egl = {"__EGL_VENDOR_LIBRARY_FILENAMES": str(tmp_path / "none.json"),
+              "PYOPENGL_PLATFORM": None}
     proc = s3d_data("render", spec, "--out", tmp_path / "auto", "--quiet", env=no_egl)
     if proc.returncode != 0 and "no offscreen GL backend" in proc.stderr:
         skip_or_fail(proc.stderr)
