@@ -53,7 +53,7 @@ def _worker_main(conn, spec_dict, backend):
     except Exception as e:  # reported to the parent, which stops the run
         conn.send(("init-error", f"{type(e).__name__}: {e}"))
         return
-    conn.send(("ready", backend, renderer.gl_renderer))
+    conn.send(("ready", renderer.gl_renderer))
     while True:
         try:
             msg = conn.recv()
@@ -135,7 +135,7 @@ class LocalExecutor:
     def _start(self, spec_dict, count):
         """Workers on the first candidate backend that starts; raises
         RenderError when none does."""
-        reasons = []
+        failed = []  # (backend, why)
         for name in self.candidates:
             ctx = _context()
             workers = [_Worker(ctx, spec_dict, name) for _ in range(count)]
@@ -145,10 +145,10 @@ class LocalExecutor:
                 return workers
             for w in workers:
                 w.kill()
-            reasons.append(f"{name}: {why}")
-        if len(self.candidates) == 1:
-            raise RenderError(f"a render worker could not start: {reasons[0].split(': ', 1)[1]}")
-        raise no_backend_error(reasons)
+            failed.append((name, why))
+        if len(failed) == 1:
+            raise RenderError(f"a render worker could not start: {failed[0][1]}")
+        raise no_backend_error([f"{name}: {why}" for name, why in failed])
 
     def _wait_ready(self, workers, timeout: float = 120.0):
         """None once one worker has its GL context, else why none could."""
@@ -168,7 +168,7 @@ class LocalExecutor:
                     return f"the worker died while starting GL (exit code {w.proc.exitcode})"
                 if msg[0] == "ready":
                     w.ready = True
-                    self.gl_renderer = msg[2]
+                    self.gl_renderer = msg[1]
                     return None
                 return msg[1]
 
