@@ -9,7 +9,6 @@ a test checks they agree.
 from __future__ import annotations
 
 import hashlib
-
 import math
 
 import numpy as np
