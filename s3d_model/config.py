@@ -226,6 +226,11 @@ class TrainConfig(_Config):
     """The silhouette term: ``l2``, the paper's mean squared difference;
     ``iou``, 1 - soft IoU per image (scale-free: a small object counts as
     much as a large one); ``l2+iou``, l2 + 0.1 iou."""
+    voxel_loss: str = setting("bce", choices=("bce", "iou", "bce+iou"))
+    """The shape term of ``supervision = "voxels"``: ``bce``, the paper's
+    binary cross-entropy per voxel; ``iou``, 1 - soft IoU of V and the true
+    voxels per shape (the metric's own form: thin parts count as much as
+    the bulk); ``bce+iou``, their sum."""
     ray: str = setting("max", choices=("max", "drc"))
     """How a ray's samples make its silhouette value: ``max`` (the paper:
     only the largest sample gets a gradient) or ``drc``, the probability that

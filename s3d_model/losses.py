@@ -22,7 +22,7 @@ against the mask of the batch's image whose shape is nearest, through that
 image's pose.
 
 ``voxels`` (the paper's "3D supervision" baseline): binary cross-entropy of
-V against the ground-truth voxels plus the squared error of the pose, (cos,
+V against the ground-truth voxels (or 1 - soft IoU, ``voxel_loss``) plus the squared error of the pose, (cos,
 sin) of the azimuth and elevation over its range, against the ground-truth
 angles (best hypothesis, as above).
 """
@@ -73,10 +73,26 @@ def silhouette_term(sil, mask, kind: str):
     l2 = ((sil - mask) ** 2).mean()
     if kind == "l2":
         return l2
-    inter = (sil * mask).flatten(1).sum(1)
-    union = (sil + mask - sil * mask).flatten(1).sum(1).clamp_min(1e-6)
-    iou = (1.0 - inter / union).mean()
+    iou = soft_iou_loss(sil, mask)
     return iou if kind == "iou" else l2 + 0.1 * iou
+
+
+def soft_iou_loss(a, b):
+    """Mean over the batch of 1 - soft IoU of (B, ...) values in [0, 1]."""
+    inter = (a * b).flatten(1).sum(1)
+    union = (a + b - a * b).flatten(1).sum(1).clamp_min(1e-6)
+    return (1.0 - inter / union).mean()
+
+
+def voxel_term(V, voxels, kind: str):
+    """The 3D-supervised shape loss of (B, D, D, D) occupancies V in [0, 1]
+    against true voxels (same shape, 0/1) (``[train] voxel_loss``): ``bce``,
+    ``iou`` (1 - soft IoU, per shape) or ``bce+iou``."""
+    bce = F.binary_cross_entropy(V.clamp(1e-6, 1 - 1e-6), voxels)
+    if kind == "bce":
+        return bce
+    iou = soft_iou_loss(V, voxels)
+    return iou if kind == "iou" else bce + iou
 
 
 def distance_to_mask(mask):
@@ -189,7 +205,7 @@ def voxel_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: flo
     the student head's, where the network has one, on the true pose)."""
     code = model.encode(batch["rgb"])
     _, _, V = _shape(model, code, stage)
-    bce = F.binary_cross_entropy(V.clamp(1e-6, 1 - 1e-6), batch["voxels"].float())
+    shape = voxel_term(V, batch["voxels"].float(), cfg.voxel_loss)
     pose = model.pose(code.float())
     az = torch.deg2rad(batch["azimuth"])
     truth = (torch.cos(az), torch.sin(az), batch["elevation"])
@@ -197,8 +213,8 @@ def voxel_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: flo
     best = err.detach().argmin(1)
     ar = torch.arange(err.shape[0], device=err.device)
     loss_pose = err[ar, best].mean()
-    loss = (bce if stage == 2 else 0.0) + loss_pose
-    parts = {"loss_bce": float(bce.detach()), "loss_pose": float(loss_pose.detach())}
+    loss = (shape if stage == 2 else 0.0) + loss_pose
+    parts = {"loss_voxels": float(shape.detach()), "loss_pose": float(loss_pose.detach())}
     if pose["logits"] is not None:
         ce = F.cross_entropy(pose["logits"], best)
         loss = loss + cfg.selector_weight * ce

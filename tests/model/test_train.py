@@ -148,12 +148,14 @@ def test_user_mistakes_get_a_message_not_a_traceback(case, mug_dataset, tmp_path
     assert "Traceback" not in out
 
 
-def test_voxel_supervised_baseline_runs(mug_dataset, tmp_path):
-    cfg = preset("smoke").replace(supervision="voxels", pose_steps=0, steps=4, val_every=4)
+@pytest.mark.parametrize("voxel_loss", ["bce", "iou"])
+def test_voxel_supervised_baseline_runs(mug_dataset, tmp_path, voxel_loss):
+    cfg = preset("smoke").replace(supervision="voxels", pose_steps=0, steps=4, val_every=4,
+                                  voxel_loss=voxel_loss)
     s = train(mug_dataset, tmp_path / "run", cfg, progress=False)
     lines = _metrics(tmp_path / "run")
-    assert s["status"] == "finished" and "loss_bce" in lines[0] and "loss_pose" in lines[0]
-    assert lines[-1]["loss_bce"] < lines[0]["loss_bce"]
+    assert s["status"] == "finished" and "loss_voxels" in lines[0] and "loss_pose" in lines[0]
+    assert lines[-1]["loss_voxels"] < lines[0]["loss_voxels"]
 
 
 def test_init_fine_tunes_on_an_image_only_dataset(mug_dataset, image_only_dataset, tmp_path):
@@ -244,3 +246,17 @@ def test_stop_on_collapse_exits_with_status_3(mug_dataset, tmp_path):
     assert code == 3, out
     assert "pose collapse" in out
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["status"] == "collapsed"
+
+
+def test_voxel_term_iou_is_zero_on_the_truth_and_counts_thin_parts():
+    from s3d_model.losses import voxel_term
+    truth = torch.zeros(2, 8, 8, 8)
+    truth[0, 2:6, 2:6, 2:6] = 1  # a block
+    truth[1, 4, 1:7, 4] = 1  # a one-voxel rod
+    assert float(voxel_term(truth, truth, "iou")) == pytest.approx(0.0, abs=1e-6)
+    blur = torch.full_like(truth, 0.05)
+    # The empty prediction loses the rod whole under IoU; BCE barely notices it.
+    rod_only = lambda kind: float(voxel_term(blur[1:], truth[1:], kind))
+    assert rod_only("iou") > 0.9 and rod_only("bce") < 0.2
+    assert float(voxel_term(blur, truth, "bce+iou")) == pytest.approx(
+        float(voxel_term(blur, truth, "bce")) + float(voxel_term(blur, truth, "iou")), rel=1e-6)
