@@ -22,9 +22,10 @@ against the mask of the batch's image whose shape is nearest, through that
 image's pose.
 
 ``voxels`` (the paper's "3D supervision" baseline): binary cross-entropy of
-V against the ground-truth voxels (or 1 - soft IoU, ``voxel_loss``) plus the squared error of the pose, (cos,
-sin) of the azimuth and elevation over its range, against the ground-truth
-angles (best hypothesis, as above).
+V against the ground-truth voxels (or 1 - soft IoU, ``voxel_loss``) plus
+the squared error of the pose, (cos, sin) of the azimuth and elevation
+over its range, against the ground-truth angles (best hypothesis, as
+above).
 """
 
 from __future__ import annotations
@@ -88,11 +89,10 @@ def voxel_term(V, voxels, kind: str):
     """The 3D-supervised shape loss of (B, D, D, D) occupancies V in [0, 1]
     against true voxels (same shape, 0/1) (``[train] voxel_loss``): ``bce``,
     ``iou`` (1 - soft IoU, per shape) or ``bce+iou``."""
+    if kind == "iou":
+        return soft_iou_loss(V, voxels)
     bce = F.binary_cross_entropy(V.clamp(1e-6, 1 - 1e-6), voxels)
-    if kind == "bce":
-        return bce
-    iou = soft_iou_loss(V, voxels)
-    return iou if kind == "iou" else bce + iou
+    return bce if kind == "bce" else bce + soft_iou_loss(V, voxels)
 
 
 def distance_to_mask(mask):
