@@ -170,12 +170,16 @@ def train_main(data_dir, out, config, steps, resume, device, seed, init, quiet, 
 @click.option("--pose-select", type=click.Choice(POSE_SELECT),
               default=None, help="Test-time pose choice instead of the run's [model] "
                                  "pose_select (every choice's Med-Err is reported anyway).")
+@click.option("--fit", "fit", metavar="CONFIG|none", default=None,
+              help="The test-time fit to each input's mask of CONFIG (a preset: smoke, cpu, "
+                   "paper, or a .toml file; its [model] fit_* keys), or none, instead of the "
+                   "run's own. The network's answer before the fit is reported beside.")
 @click.option("--no-pictures", is_flag=True, help="Skip the PNG pictures.")
 @_quiet_only_errors
 @click.version_option(package_name="s3d")
 @_clean_errors("s3d-eval", _eval_errors)
 def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, threshold, n_points,
-              crop, pose_select, device, no_pictures, quiet):
+              crop, pose_select, fit, device, no_pictures, quiet):
     """Evaluate trained runs (RUN_DIR of `s3d-train`) with the paper's protocol:
     voxel IoU at a threshold chosen on val, the mean-shape baseline, pose
     Med-Err and Acc pi/6, mean symmetric Hausdorff.  Writes report.json,
@@ -185,7 +189,8 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
     reports = evaluate(list(run_dirs), list(data), out, split=split, val_split=val_split,
                        views_per_instance=views, seed=seed, size_m=list(size_m) or None,
                        device=device, threshold=threshold, n_points=n_points,
-                       pictures=not no_pictures, crop=crop, pose_select=pose_select, log=log)
+                       pictures=not no_pictures, crop=crop, pose_select=pose_select,
+                       fit=fit, log=log)
     out_dir = out if out is not None else Path(run_dirs[0]) / "eval"
     for r in reports:
         mm = f", {r['hausdorff_mm']:.2f} mm" if r.get("hausdorff_mm") is not None else ""
@@ -193,7 +198,11 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
                    f"{r['n_views']} views): IoU {r['iou']:.3f} at {r['iou_threshold']:g} "
                    f"(mean shape {r['meanshape_iou']:.3f}); pose Med-Err "
                    f"{r['pose_median_deg']:.1f} deg, Acc pi/6 {r['pose_acc_pi6']:.2f}; "
-                   f"Hausdorff {r['hausdorff']:.4f}{mm}")
+                   f"Hausdorff {r['hausdorff']:.4f}{mm}"
+                   + (f"; the network alone, before the fit to the mask: IoU "
+                      f"{r['iou_network']:.3f}, pose Med-Err "
+                      f"{r['pose_median_deg_network']:.1f} deg, Acc pi/6 "
+                      f"{r['pose_acc_pi6_network']:.2f}" if r.get("fit_steps") else ""))
     if not quiet:
         click.echo(f"s3d-eval: report in {out_dir / 'report.md'}", err=True)
 

@@ -119,6 +119,28 @@ class ModelConfig(_Config):
     mean shape: a silhouette moves the whole shape along the category's
     modes (a wider mug is wider in depth too) instead of carving along its
     own rays.  0 = no basis."""
+    fit_steps: int = setting(0, 0, 100_000, kind=int)
+    """Test time, where the input's mask is given (``s3d-eval``,
+    ``s3d-predict`` with a mask or an alpha channel): the network's basis
+    coefficients c and its chosen pose are the start of this many Adam steps
+    that fit V, projected through the pose, to the mask -- the training's
+    silhouette L2 for one image plus ``fit_prior`` * mean(c^2)
+    (:func:`s3d_model.fitting.fit_to_mask`).  What the network learnt across
+    instances is the start; the fit adds what this one silhouette says.
+    Needs ``basis_size`` > 0.  0 = the network's answer as it is (and always
+    in the validation during training, which follows what the network
+    learns)."""
+    fit_prior: float = setting(1e-3, 0.0, 1e6)
+    """Weight of the unit-Gaussian prior mean(c^2) in the test-time fit
+    (``fit_steps``): it keeps the modes one silhouette cannot see near
+    the mean shape."""
+    fit_lr: float = setting(0.05, 1e-6, 10.0)
+    """Adam's step size for c in the test-time fit (``fit_steps``), in units
+    of c (the train shapes' coefficients have unit variance)."""
+    fit_pose_lr: float = setting(0.0, 0.0, 45.0)
+    """Adam's step size for the azimuth and elevation in the test-time fit,
+    degrees: the chosen pose is refined with the shape (the elevation kept
+    in the dataset's range).  0 = the pose held as chosen."""
     mirror: bool = setting(False)
     """V is made symmetric about the category's mirror plane, V = (V + M V)/2
     (the plane x = 0 or z = 0 measured on the train split's voxels and
@@ -309,6 +331,9 @@ class TrainConfig(_Config):
                               "is about the mean shape)")
         if self.basis_prior and not m.basis_size:
             raise ConfigError("basis_prior needs [model] basis_size > 0")
+        if m.fit_steps and not m.basis_size:
+            raise ConfigError("[model] fit_steps needs basis_size > 0 (the fit moves "
+                              "the basis coefficients)")
         if 4 * 2 ** (len(m.decoder_channels) + 1) < 4 * m.residual_upsample:
             raise ConfigError(f"[model] residual_upsample = {m.residual_upsample} is coarser "
                               "than the decoder's first grid (4^3)")
@@ -332,7 +357,8 @@ PRESETS: dict[str, dict] = {
         "name": "smoke", "steps": 6, "pose_steps": 3, "log_every": 1, "val_every": 3,
         "checkpoint_every": 3, "lr_decoder": 1e-3, "residual_l2": 0.0, "basis_prior": 1e-3,
         "model": {"width": 0.0625, "decoder_fc": 1024, "pose_hypotheses": 4,
-                  "residual_bound": 0.0, "basis_size": 4, "free_residual": False},
+                  "residual_bound": 0.0, "basis_size": 4, "free_residual": False,
+                  "fit_steps": 3, "fit_pose_lr": 0.5},
         "data": {"batch_size": 4, "silhouette_size": 16, "depth_samples": 16,
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
                  "val_views_per_instance": 1, "val_models": 4},

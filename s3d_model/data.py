@@ -23,12 +23,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from s3d_data import shards
 from s3d_data.cameras import stable_hash
 from s3d_data.crop import crop_object, margin_of_fill
 from s3d_data.files import file_sha256
+
+from .projection import at_silhouette_size
 
 
 class DataError(ValueError):
@@ -98,13 +99,8 @@ class ViewSet:
         """Tensors of the views ``index`` (long tensor) on ``device``; the
         masks box-filtered to ``silhouette_size`` and K scaled to it."""
         index = torch.as_tensor(index, dtype=torch.long)
-        H = self.mask.shape[-1]
-        size = silhouette_size or H
-        mask = self.mask[index]
-        K = self.K[index].clone()
-        if size != H:
-            mask = F.avg_pool2d(mask[:, None], H // size)[:, 0]
-            K[:, :2] *= size / H
+        mask, K = at_silhouette_size(self.mask[index], self.K[index],
+                                     silhouette_size or self.mask.shape[-1])
         out = {"rgb": self.rgb[index], "mask": mask, "K": K, "index": index}
         for name in ("R", "t", "azimuth", "elevation"):
             value = getattr(self, name)

@@ -55,7 +55,7 @@ from s3d_data.files import (DeviceError, atomic_write_npz, atomic_write_png, ato
                             resolve_device, staged_dir)
 
 from . import metrics as E
-from .config import ConfigError
+from .config import ConfigError, load_config
 from . import viz
 from .data import (DataError, ViewSet, batches, crop_views, dataset_info, load_views,
                    resolve_dataset_dir)
@@ -208,7 +208,9 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
     ``size`` pixels, ``depth_samples`` per ray, camera ``distance``).
 
     Returns dict: ``model_id`` (M,) str, ``view`` (M,) int, ``occupancy``
-    (M, N, N, N) float32 (before thresholding), ``azimuth``, ``elevation``
+    (M, N, N, N) float32 (before thresholding; with ``[model] fit_steps``
+    the fitted V, and the network's own in ``occupancy_network``, its chosen
+    hypothesis in ``R_network``), ``azimuth``, ``elevation``
     (M,) degrees and ``R`` (M, 3, 3) of the run's test-time choice,
     ``hyp_R`` (M, H, 3, 3) of all hypotheses, ``R_selector``, with more
     than one hypothesis ``R_silhouette`` (the re-projection of the run's
@@ -217,8 +219,8 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
     ``R_gt``; with voxels ``gt_index`` (M,) into ``views.voxels``.
     """
     sil = "silhouette_meanshape" if model.cfg.pose_select_shape == "meanshape" else "silhouette"
-    acc = {k: [] for k in ("occupancy", "azimuth", "elevation", "R", "hyp_R", "R_selector",
-                           "R_silhouette", "R_student")}
+    acc = {k: [] for k in ("occupancy", "occupancy_network", "azimuth", "elevation", "R",
+                           "R_network", "hyp_R", "R_selector", "R_silhouette", "R_student")}
     model.eval()
     with torch.no_grad():
         for idx in batches(len(views), batch_size):
@@ -227,6 +229,10 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
                               choices=(sil,))
             chosen = out.pose()
             acc["occupancy"].append(out.voxels.cpu().numpy().astype(np.float32))
+            if out.network_voxels is not None:
+                acc["occupancy_network"].append(out.network_voxels.cpu().numpy()
+                                                .astype(np.float32))
+                acc["R_network"].append(out.network_pose["R"].double().cpu().numpy())
             acc["azimuth"].append(chosen["azimuth"].double().cpu().numpy())
             acc["elevation"].append(chosen["elevation"].double().cpu().numpy())
             acc["R"].append(chosen["R"].double().cpu().numpy())
@@ -292,6 +298,8 @@ class Subject:
     with ``--crop``, or always for a run trained on crops; None as rendered."""
     pose_select_given: bool = False
     """The test-time pose choice came from ``--pose-select``, not the run."""
+    fit_given: str | None = None
+    """``s3d-eval --fit``'s config, where the test-time fit is not the run's own."""
     crop_camera: str | None = None
     """``"photo"`` (``--crop``: every view given the K ``s3d-predict``
     assumes for a photo, :func:`input_intrinsics`) or ``"cropped"`` (a run
@@ -299,20 +307,44 @@ class Subject:
     None as rendered."""
 
 
+FIT_KEYS = ("fit_steps", "fit_prior", "fit_lr", "fit_pose_lr")
+"""The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
+
+
+def _pose_select_keys(value, option):
+    return {"pose_select": value}
+
+
+def _fit_keys(value, option):
+    """The test-time fit's keys of config ``value`` (``"none"``: no fit)."""
+    if value == "none":
+        return {"fit_steps": 0}
+    try:
+        model = load_config(value).model
+    except ConfigError as e:
+        raise EvalError(f"{option} {value}: {e}") from None
+    return {k: getattr(model, k) for k in FIT_KEYS}
+
+
 def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
-                 device, log, crop=False, pose_select=None) -> Subject:
+                 device, log, crop=False, pose_select=None, fit=None) -> Subject:
     """Step 1, the checks: the run, its dataset and the views of both
     splits, or an :class:`EvalError` saying what does not fit.
     pose_select: the test-time pose choice instead of the run's ``[model]
-    pose_select`` (None: the run's)."""
+    pose_select``; fit: the test-time fit of another config (a preset name or
+    TOML file: its ``[model] fit_*`` keys) or ``"none"``, instead of the
+    run's (None: the run's own for both)."""
     dev = device_of(device)
     ckpt, record, model = open_run(run_dir, dev)
-    if pose_select is not None:
-        cfg = replace(model.cfg, pose_select=pose_select)
+    for option, value, keys in (("--pose-select", pose_select, _pose_select_keys),
+                                ("--fit", fit, _fit_keys)):
+        if value is None:
+            continue
+        cfg = replace(model.cfg, **keys(value, option))
         try:
             record.config.replace(model=cfg).check()
         except ConfigError as e:
-            raise EvalError(f"--pose-select {pose_select} does not fit {run_dir}: {e}") from None
+            raise EvalError(f"{option} {value} does not fit {run_dir}: {e}") from None
         model.cfg = cfg
     try:
         info = dataset_info(dataset_for_run(data_dir, record.category), require_meanshape=False)
@@ -367,7 +399,8 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
         test, val = _crop(test, fill, camera), _crop(val, fill, camera)
     return Subject(Path(run_dir), ckpt, record, model, info, same, test, val, meanshape,
                    ms_source, record.camera.distance, dev, fill,
-                   pose_select_given=pose_select is not None, crop_camera=camera)
+                   pose_select_given=pose_select is not None,
+                   fit_given=fit, crop_camera=camera)
 
 
 def predictions(sub: Subject, batch_size=64):
@@ -403,6 +436,7 @@ def shape_numbers(sub: Subject, P, PV, threshold, thresholds, val_split) -> dict
     P["iou"] = E.voxel_iou(P["occupancy"], gt_of_test, th)
     ms_iou = E.voxel_iou(np.broadcast_to(sub.meanshape, gt_of_test.shape), gt_of_test, ms_th)
     return {**_hull_numbers(sub, P, PV, thresholds, threshold), **_spread_numbers(sub, P, th),
+        **_network_numbers(sub, P, PV, threshold, thresholds),
         "iou": float(np.mean(P["iou"])), "iou_threshold": float(th),
         "iou_threshold_source": source, "iou_sweep_val": sweep,
         # the test sweep for reference only: never a threshold's choice
@@ -411,6 +445,27 @@ def shape_numbers(sub: Subject, P, PV, threshold, thresholds, val_split) -> dict
         "meanshape_iou": float(np.mean(ms_iou)), "meanshape_iou_threshold": float(ms_th),
         "meanshape_iou_sweep_val": ms_sweep,
     }
+
+
+def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
+    """With the test-time fit (``[model] fit_steps``): the network's own
+    shape before it, scored as the fitted one (threshold chosen on val)."""
+    source = f"--fit {sub.fit_given}" if sub.fit_given else "the run's config"
+    if "occupancy_network" not in P:
+        return {"fit_steps": 0, "fit_source": source}
+    gt = sub.test.voxels.numpy()[P["gt_index"]]
+    if threshold is None and PV is not None:
+        th, _ = E.choose_threshold(PV["occupancy_network"],
+                                   sub.val.voxels.numpy()[PV["gt_index"]], thresholds)
+    else:
+        th = float(threshold)
+    first = _first_views(P)
+    cfg = sub.model.cfg
+    return {"fit_steps": cfg.fit_steps, "fit_prior": cfg.fit_prior, "fit_lr": cfg.fit_lr,
+            "fit_pose_lr": cfg.fit_pose_lr, "fit_source": source,
+            "iou_network": float(np.mean(E.voxel_iou(P["occupancy_network"], gt, th))),
+            "iou_network_threshold": float(th),
+            "spread_iou_network": E.shape_spread(P["occupancy_network"][first] > th)}
 
 
 def _first_views(P) -> list:
@@ -496,6 +551,11 @@ def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
         by["silhouette"] = E.pose_summary(E.rotation_error_deg(P["R_silhouette"], P["R_gt"]))
     if "R_student" in P:
         by["student"] = E.pose_summary(E.rotation_error_deg(P["R_student"], P["R_gt"]))
+    fit = {}
+    if "R_network" in P:  # the chosen hypothesis before the test-time fit
+        net = E.pose_summary(E.rotation_error_deg(P["R_network"], P["R_gt"]))
+        fit = {"pose_median_deg_network": net["median_deg"],
+               "pose_acc_pi6_network": net["acc_pi6"]}
     if PV is not None:
         PV["pose_err_deg"] = E.rotation_error_deg(PV["R"], PV["R_gt"])
     return {
@@ -514,7 +574,7 @@ def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
                           "chosen_on": val_split if PV is not None else split},
         "constant_pose_median_deg": const["median_deg"],
         "constant_pose_acc_pi6": const["acc_pi6"],
-        **_symmetry_numbers(sub, P),
+        **fit, **_symmetry_numbers(sub, P),
     }, el_range
 
 
@@ -583,7 +643,7 @@ def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed)
 def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_instance=2,
                  seed=0, size_m=None, device="auto", threshold=None,
                  thresholds=E.DEFAULT_THRESHOLDS, n_points=E.DEFAULT_POINTS, batch_size=64,
-                 crop=False, pose_select=None, log=None):
+                 crop=False, pose_select=None, fit=None, log=None):
     """Evaluate one run; returns (report dict, predictions, val predictions or None, extras).
 
     The report (``report.json``) holds at least ``iou``, ``iou_threshold``,
@@ -596,11 +656,15 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
       the way ``s3d-predict`` feeds photos to the network.
     pose_select: the test-time pose choice instead of the run's (``selector``,
       ``silhouette``, ``student``; recorded as ``pose_select_source``).
+    fit: the test-time fit to the mask of another config (a preset or TOML
+      file, its ``[model] fit_*`` keys) or ``"none"``, instead of the run's
+      (recorded as ``fit_source``; the network's own answer beside, as
+      ``iou_network`` and ``pose_median_deg_network``).
     """
     log = log or (lambda msg: None)
     t0 = time.time()
     sub = open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
-                       device, log, crop, pose_select)
+                       device, log, crop, pose_select, fit)
     P, PV = predictions(sub, batch_size)
     shape = shape_numbers(sub, P, PV, threshold, thresholds, val_split)
     pose, el_range = pose_numbers(sub, P, PV, split, val_split)
@@ -698,8 +762,9 @@ def _mean_of(values):
 def _method(r):
     sup = {"silhouette": "silhouettes", "voxels": "3D supervision"}.get(r["run"]["supervision"],
                                                                          r["run"]["supervision"])
+    fit = f", fitted to the mask ({r['fit_steps']} steps)" if r.get("fit_steps") else ""
     return f"{r.get('label', Path(r['run']['dir']).name)} ({sup}, {r['run']['config_name']}, " \
-           f"step {r['run']['step']})"
+           f"step {r['run']['step']}{fit})"
 
 
 def _value_table(cols, rows_spec, digits=3):
@@ -838,6 +903,16 @@ def details_markdown(r):
         ms = r["meanshape_iou_sweep_val"]
         L.append("  | mean shape val IoU | " + " | ".join(f"{ms[t]:.3f}" for t in show) + " |")
         L.append("")
+    if r.get("fit_steps"):
+        pose = (f"the pose refined with it at {r['fit_pose_lr']:g}° a step"
+                if r.get("fit_pose_lr") else "the pose held")
+        L.append(f"- Test-time fit to each input's mask from the network's answer "
+                 f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
+                 f"{r['fit_prior']:g}, {pose}; {r['fit_source']}): the network alone "
+                 f"scores IoU {r['iou_network']:.3f} (threshold "
+                 f"{r['iou_network_threshold']:g}), spread {r['spread_iou_network']:.3f}, "
+                 f"pose Med-Err {_f(r['pose_median_deg_network'], 1)}° / Acc π/6 "
+                 f"{_f(r['pose_acc_pi6_network'], 2)}.")
     L.append(f"- Pose: Med-Err {_f(r['pose_median_deg'], 1)}°, Acc π/6 "
              f"{_f(r['pose_acc_pi6'], 2)}, mean {_f(r['pose_mean_deg'], 1)}°, azimuth "
              f"median error {_f(r['azimuth_median_deg'], 1)}°; best hypothesis (oracle) "
@@ -934,7 +1009,8 @@ def _write_all(stage, results, single, split, pictures):
 
 def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val",
              views_per_instance=2, seed=0, size_m=None, device="auto", threshold=None,
-             n_points=E.DEFAULT_POINTS, pictures=True, crop=False, pose_select=None, log=None):
+             n_points=E.DEFAULT_POINTS, pictures=True, crop=False, pose_select=None,
+             fit=None, log=None):
     """Evaluate runs and write the report(s); returns the list of reports.
 
     data_dirs: one dataset (or a directory of datasets, chosen by each run's
@@ -969,7 +1045,7 @@ def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val"
         report, P, PV, extras = evaluate_run(
             run, data, split=split, val_split=val_split, views_per_instance=views_per_instance,
             seed=seed, size_m=size, device=device, threshold=threshold, n_points=n_points,
-            crop=crop, pose_select=pose_select, log=log)
+            crop=crop, pose_select=pose_select, fit=fit, log=log)
         report["label"] = label
         results.append((report, P, PV, extras))
     single = len(results) == 1
@@ -977,7 +1053,11 @@ def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val"
     with staged_dir(out_dir) as stage:
         _write_all(stage, results, single, split, pictures)
     for run, (report, *_) in zip(run_dirs, results):
-        if report["iou_threshold_source"] != "fixed":  # chosen on val: it goes with the run
+        if report.get("fit_source", "the run's config") != "the run's config":
+            # s3d-predict fits as the run's config says: this threshold is not its.
+            log(f"s3d-eval: {run}: threshold.json left as it was ({report['fit_source']} is "
+                "not the run's own test-time fit)")
+        elif report["iou_threshold_source"] != "fixed":  # chosen on val: it goes with the run
             save_threshold(run_dir_of(run), report["iou_threshold"],
                            chosen_on=report["iou_threshold_source"],
                            dataset_sha256=report["dataset_sha256"],

@@ -32,7 +32,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .projection import camera_translation, project_silhouette, rotation_from_cos_sin
+from .fitting import fit_to_mask
+from .projection import (at_silhouette_size, camera_translation, project_silhouette,
+                         rotation_from_cos_sin)
 
 _SLOPE = 0.2
 _EPS = 0.01
@@ -167,13 +169,9 @@ def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples):
     to ``size`` (which must divide H).  The training's best hypothesis and
     the test-time re-projection choice are both its argmin; no gradients."""
     B, m = R.shape[:2]
-    H = mask.shape[-1]
-    if H % size:
-        raise ValueError(f"silhouette_errors: size {size} must divide the mask's {H}")
     with torch.no_grad():
-        mask_s = F.avg_pool2d(mask.float()[:, None], H // size)  # (B, 1, s, s)
-        K_s = K.float().clone()
-        K_s[:, :2] *= size / H
+        mask_s, K_s = at_silhouette_size(mask, K.float(), size)
+        mask_s = mask_s[:, None]                                 # (B, 1, s, s)
         t = camera_translation(B * m, distance, voxels.device)
         sil = project_silhouette(voxels.float().repeat_interleave(m, 0),
                                  K_s.repeat_interleave(m, 0), R.float().reshape(B * m, 3, 3), t,
@@ -214,10 +212,22 @@ class Inference:
     none), else the selector."""
     student: dict | None = None
     """The student head's pose (cos, sin, azimuth, elevation (B,), R (B, 3, 3)), or None."""
+    network_voxels: torch.Tensor | None = None
+    """(B, N, N, N) the network's V before the test-time fit to the mask
+    (``[model] fit_steps``), where one was made; ``voxels`` is then the
+    fitted V.  None without a fit."""
+    network_pose: dict | None = None
+    """The chosen hypothesis before the fit (as :meth:`pose`), or None without one."""
+    fitted_pose: dict | None = None
+    """The pose after the fit (the chosen one, refined with ``fit_pose_lr``),
+    which :meth:`pose` then returns; None without a fit."""
 
     def pose(self, choice: str | None = None) -> dict:
-        """The pose of ``choice`` (default: the chosen one) per image:
-        cos, sin, azimuth, elevation (B,), R (B, 3, 3)."""
+        """The pose of ``choice`` per image: cos, sin, azimuth, elevation (B,),
+        R (B, 3, 3); by default the chosen one (after the test-time fit,
+        where one was made)."""
+        if choice is None and self.fitted_pose is not None:
+            return self.fitted_pose
         choice = choice or self.chosen
         if choice == "student":
             return self.student
@@ -309,17 +319,25 @@ class S3DNet(nn.Module):
         """The residual dV (B, N, N, N): the decoder's (bounded when
         residual_bound > 0) plus sum_k c_k B_k of the basis coefficients
         (given, or computed from ``code``)."""
-        n = self.meanshape.shape[0]
-        dv = None
-        if self.decoder is not None:
-            raw = self.decoder(code)
-            b = self.cfg.residual_bound
-            dv = b * torch.tanh(raw / b) if b > 0 else raw
+        dv = self._decoder_residual(code)
         if self.basis_head is not None:
             c = self.coefficients(code) if coefficients is None else coefficients
-            part = (c @ self.basis).reshape(-1, n, n, n)
-            dv = part if dv is None else dv + part
+            dv = self._plus_basis(dv, c)
         return dv
+
+    def _decoder_residual(self, code):
+        """The 3D decoder's part of dV (B, N, N, N), or None without one."""
+        if self.decoder is None:
+            return None
+        raw = self.decoder(code)
+        b = self.cfg.residual_bound
+        return b * torch.tanh(raw / b) if b > 0 else raw
+
+    def _plus_basis(self, dv, c):
+        """dV (or None) plus sum_k c_k B_k of coefficients c (B, K)."""
+        n = self.meanshape.shape[0]
+        part = (c @ self.basis).reshape(-1, n, n, n)
+        return part if dv is None else dv + part
 
     def compose(self, residual):
         """V (B, N, N, N) from the residual and the mean shape (or, with
@@ -366,7 +384,7 @@ class S3DNet(nn.Module):
                                  depth_samples).argmin(1)
 
     def infer(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None,
-              choices=()) -> Inference:
+              choices=(), fit=True) -> Inference:
         """The one inference path: images (B, H, W, 3) uint8 -> voxels and a pose.
 
         Without a mask the selector chooses the pose.  With the input's
@@ -374,10 +392,15 @@ class S3DNet(nn.Module):
         ``distance``, the run's test-time choice (``[model] pose_select``;
         re-projection at ``size`` pixels and ``depth_samples`` per ray, the
         run's silhouette size and depth samples) is made, and so are the
-        other ``choices`` asked for (for a report of every way to choose).
+        other ``choices`` asked for (for a report of every way to choose);
+        then, with ``[model] fit_steps`` and ``fit``, the shape (and with
+        ``fit_pose_lr`` the pose) is fitted to the mask from there
+        (:func:`s3d_model.fitting.fit_to_mask`).
         """
         code = self.encode(rgb).float()
-        dv = self.residual(code)
+        base = self._decoder_residual(code)
+        coeff = self.coefficients(code).float() if self.basis_head is not None else None
+        dv = base if coeff is None else self._plus_basis(base, coeff)
         V = self.compose(dv).float()
         pose = self.pose(code)
         B = pose["azimuth"].shape[0]
@@ -394,7 +417,18 @@ class S3DNet(nn.Module):
                              else self.meanshape.expand(B, -1, -1, -1))
                     made[name] = self._by_silhouette(pose, shape, mask, K, distance, size,
                                                      depth_samples)
-        return Inference(V, dv, pose, made, chosen, pose.get("student"))
+        out = Inference(V, dv, pose, made, chosen, pose.get("student"))
+        cfg = self.cfg
+        if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
+                and distance is not None:
+            c, fitted = fit_to_mask(self.compose, self.basis, coeff, out.pose(), mask, K,
+                                    distance, size, depth_samples, cfg.fit_steps, cfg.fit_prior,
+                                    cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range, base)
+            out.network_voxels, out.network_pose = V, out.pose()
+            out.residual = self._plus_basis(base, c)
+            out.voxels = self.compose(out.residual).float()
+            out.fitted_pose = fitted
+        return out
 
     def forward(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None):
         """:meth:`infer` as a dict: ``voxels`` (B, N, N, N), ``residual`` and

@@ -24,11 +24,13 @@ Output directory::
                   metres (the object's longest side = size_m), else normalised
                   units (longest side 1); the meshes use the same units
     pose.json     azimuth, elevation (degrees), R (OpenCV, x_cam = R x_obj + t),
-                  t, K, the hypotheses, threshold, units
+                  t, K, the hypotheses, threshold, units, fit_steps (the
+                  steps of the shape's fit to the mask; 0 without a mask)
     preview.png   input | network input | surface from the predicted view, +90, +180 deg
 
 The camera (K from the field of view, the distance), the mean shape and
-the test-time pose choice come from the run record in the checkpoint
+the test-time pose choice and fit of the shape to the mask (``[model]
+fit_steps``) come from the run record in the checkpoint
 (:mod:`s3d_model.run`), so a run predicts the same wherever it is copied.
 The threshold is ``--threshold``, else the one ``s3d-eval`` chose on val
 and stored with the run (``RUN_DIR/threshold.json``), else 0.5.  Every
@@ -399,7 +401,9 @@ def run_network(predictor: Predictor, net_rgb, net_mask=None):
         results.append({"occupancy": V[i].astype(np.float32),
                         "azimuth": float(sel["azimuth"][i]),
                         "elevation": float(sel["elevation"][i]),
-                        "R": sel["R"][i].double().cpu().numpy(), "hypotheses": hyps})
+                        "R": sel["R"][i].double().cpu().numpy(), "hypotheses": hyps,
+                        "fit_steps": (model.cfg.fit_steps
+                                            if out.network_voxels is not None else 0)})
     return results
 
 
@@ -474,6 +478,7 @@ def prediction_of(result, predictor: Predictor, info, size_m=None, n_points=DEFA
                       "t is the rendered camera's; for a cropped photo only R is meaningful.",
         "hypotheses": result["hypotheses"],
         "threshold": th, "threshold_source": predictor.threshold_source,
+        "fit_steps": result.get("fit_steps", 0),
         "units": "m" if size_m else "normalised (longest side 1)",
         "size_m": float(size_m) if size_m else None,
         "n_vertices": int(len(verts)), "n_faces": int(len(faces)), "n_points": int(len(pts)),

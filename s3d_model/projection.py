@@ -67,6 +67,20 @@ def extrinsics(azimuth_deg, elevation_deg, distance):
     return R, t
 
 
+def at_silhouette_size(mask, K, size):
+    """A mask and its camera as the silhouette loss compares them:
+    ``mask`` (B, H, H) in [0, 1] box-filtered to (B, size, size) and K
+    (B, 3, 3) scaled to it; ``size`` must divide H (a ValueError says so)."""
+    H = mask.shape[-1]
+    if H % size:
+        raise ValueError(f"silhouette size {size} must divide the mask's {H} px")
+    K = K.clone()
+    if size != H:
+        mask = F.avg_pool2d(mask.float()[:, None], H // size)[:, 0]
+        K[:, :2] *= size / H
+    return mask, K
+
+
 def camera_translation(n, distance, device=None, dtype=torch.float32):
     """t (n, 3) = (0, 0, ``distance``): every camera of CONVENTIONS looks at
     the origin from that distance, so its translation is the same."""

@@ -76,11 +76,12 @@ METHODS: dict[str, Method] = {
     # The paper's ablations: one factor each.  Without the mean shape the decoder
     # predicts the whole grid (sigmoid) from a free residual; a bound or penalty
     # on its output would then mean something else, so both are off, and the
-    # hypotheses are judged by the predicted V, there being no mean shape.
+    # hypotheses are judged by the predicted V, there being no mean shape; with
+    # no basis there is nothing for the test-time fit to move.
     "no-meanshape": Method("Ours w/o mean shape", {
         "residual_l2": 0.0, "basis_prior": 0.0,
         "model": {"shape_prior": "none", "residual_bound": 0.0, "basis_size": 0,
-                  "free_residual": True},
+                  "free_residual": True, "fit_steps": 0},
         "data": {"hypothesis_shape": "predicted"}}, "ablation"),
     "no-pose-first": Method("Ours w/o pose-first stage", {"pose_steps": 0}, "ablation"),
     "views24": Method("Ours, 24 views per instance", {"data": {"views_per_instance": 24}},

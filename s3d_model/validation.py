@@ -35,7 +35,10 @@ VAL_BATCH = 64
 @torch.no_grad()
 def _batch_metrics(model: S3DNet, b, distance, size, samples, ths, baseline, acc):
     """Add one batch's per-view values to the lists of ``acc``."""
-    out = model.infer(b["rgb"], b["mask"], b["K"], distance, size, samples, choices=CHOICES)
+    # fit=False: validation follows what the network learns, and a fit per
+    # validation would cost the training minutes.
+    out = model.infer(b["rgb"], b["mask"], b["K"], distance, size, samples, choices=CHOICES,
+                      fit=False)
     pose, V, sel = out.hypotheses, out.voxels, out.pose()
     n, m = pose["azimuth"].shape
     ms = model.meanshape.float().expand(n, -1, -1, -1)

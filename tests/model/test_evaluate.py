@@ -65,9 +65,12 @@ def test_report_has_the_protocols_numbers(report_dir, mug_dataset, smoke_run):
     assert rep["hausdorff_mm"] == pytest.approx(rep["hausdorff"] * 100.0)
     assert 0 <= rep["iou"] <= 1 and 0 <= rep["meanshape_iou"] <= 1
     assert 0 <= rep["pose_median_deg"] <= 180 and 0 <= rep["pose_acc_pi6"] <= 1
+    # the headline is after the smoke preset's test-time fit; the chosen
+    # hypothesis before it is its choice's row
     choice = rep["pose_select"]
-    assert rep["pose_median_deg_by_choice"][choice] == rep["pose_median_deg"]
-    assert rep["pose_acc_pi6_by_choice"][choice] == rep["pose_acc_pi6"]
+    assert rep["fit_steps"] == 3 and rep["fit_source"] == "the run's config"
+    assert rep["pose_median_deg_by_choice"][choice] == rep["pose_median_deg_network"]
+    assert rep["pose_acc_pi6_by_choice"][choice] == rep["pose_acc_pi6_network"]
     assert rep["pose_acc_pi6_by_choice"].keys() == rep["pose_median_deg_by_choice"].keys()
     assert 0 < rep["hausdorff"] < 0.5
     md = (report_dir / "report.md").read_text()
@@ -255,4 +258,37 @@ def test_pose_select_overrides_the_runs_choice(smoke_run, mug_dataset, tmp_path)
     assert code == 0, text
     rep = json.loads((tmp_path / "sil" / "report.json").read_text())
     assert rep["pose_select"] == "silhouette" and rep["pose_select_source"] == "--pose-select"
-    assert rep["pose_median_deg"] == rep["pose_median_deg_by_choice"]["silhouette"]
+    # the chosen hypothesis, before the smoke preset's test-time fit refines it
+    assert rep["pose_median_deg_network"] == rep["pose_median_deg_by_choice"]["silhouette"]
+
+
+def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_path):
+    before = (smoke_run / "threshold.json").read_text() \
+        if (smoke_run / "threshold.json").is_file() else None
+    fit = tmp_path / "fit.toml"
+    fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\n')
+    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "fit",
+                      "--fit", fit, "--device", "cpu", "--no-pictures")
+    assert code == 0, text
+    assert "the network alone, before the fit to the mask" in text
+    rep = json.loads((tmp_path / "fit" / "report.json").read_text())
+    assert rep["fit_steps"] == 5 and rep["fit_pose_lr"] == 0.5
+    assert rep["fit_source"] == f"--fit {fit}"
+    assert 0.0 <= rep["iou_network"] <= 1.0 and 0.0 <= rep["spread_iou_network"] <= 1.0
+    assert "Test-time fit to each input's mask" in (tmp_path / "fit" / "report.md").read_text()
+    # not the run's own fit, so s3d-predict's threshold is left alone
+    after = (smoke_run / "threshold.json").read_text() \
+        if (smoke_run / "threshold.json").is_file() else None
+    assert after == before
+    # the network's answer is what an evaluation without the fit reports
+    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "plain",
+                      "--fit", "none", "--device", "cpu", "--no-pictures")
+    plain = json.loads((tmp_path / "plain" / "report.json").read_text())
+    assert code == 0 and plain["fit_steps"] == 0 and "iou_network" not in plain
+    assert rep["iou_network"] == pytest.approx(plain["iou"], abs=1e-9)
+    assert rep["pose_median_deg_network"] == pytest.approx(plain["pose_median_deg"], abs=1e-9)
+    # a config that cannot be read is one line, no report
+    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "bad",
+                      "--fit", tmp_path / "nosuch.toml", "--device", "cpu", "--no-pictures")
+    assert code == 2 and "nosuch.toml" in text and "Traceback" not in text
+    assert not (tmp_path / "bad").exists()

@@ -232,3 +232,98 @@ def test_the_paper_residual_adds_without_bounds():
     dv = torch.full((1, 32, 32, 32), 0.7)
     V = model.compose(dv)
     torch.testing.assert_close(V, torch.from_numpy(_meanshape())[None] + 0.7)
+
+
+# --------------------------------------------------------------------------- the test-time fit
+
+def _cylinder(radius, half_height, n=32):
+    g = (np.arange(n) + 0.5) / n - 0.5
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    return ((np.sqrt(x ** 2 + z ** 2) < radius) & (np.abs(y) < half_height)).astype(np.float32)
+
+
+def _posed(model, az, el):
+    """Make ``model``'s only pose hypothesis (az, el) for every image."""
+    from s3d_model.projection import rotation_from_angles
+    az, el = torch.as_tensor(az).float()[:, None], torch.as_tensor(el).float()[:, None]
+    rad = torch.deg2rad(az)
+    pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el,
+            "R": rotation_from_angles(az, el), "logits": None}
+    model.pose = lambda code: {k: (v if v is None else v[:len(code)]) for k, v in pose.items()}
+
+
+def _mask_of(shape, az, el, n_images=2):
+    from s3d_model.projection import extrinsics, intrinsics, project_silhouette
+    R, t = extrinsics(torch.full((n_images,), az), torch.full((n_images,), el), 2.0)
+    K = intrinsics(64, 52.0).expand(n_images, 3, 3).clone()
+    V = torch.from_numpy(shape).expand(n_images, -1, -1, -1)
+    return project_silhouette(V, K, R, t, 64, 64), K
+
+
+def _fit_case(steps=80, prior=0.0):
+    """A model whose two modes widen and heighten a cylinder (the mean shape),
+    the mask of the shape c* = (1, 1) seen from (30°, 20°), and the true pose
+    given as the network's only hypothesis."""
+    ms = _cylinder(0.25, 0.3)
+    basis = np.stack([_cylinder(0.35, 0.3) - ms, _cylinder(0.25, 0.42) - ms])
+    truth = np.clip(ms + basis.sum(0), 0, 1)
+    cfg = ModelConfig(width=0.125, basis_size=2, free_residual=False, fit_steps=steps,
+                      fit_prior=prior, fit_lr=0.05)
+    model = network.build_model(cfg, ms, (0.0, 40.0), 64, basis=basis)
+    _posed(model, [30.0, 30.0], [20.0, 20.0])
+    mask, K = _mask_of(truth, 30.0, 20.0)
+    return model, mask, K, basis, truth
+
+
+def test_the_test_time_fit_finds_the_shape_the_mask_shows():
+    model, mask, K, basis, truth = _fit_case()
+    images = _images(2)
+    out = model.infer(images, mask, K, 2.0, 32, 32)
+    # the fresh network says the mean shape; the fit moves it to the one masked
+    assert torch.equal(out.network_voxels, model.meanshape.expand(2, -1, -1, -1))
+    c = np.linalg.lstsq(basis.reshape(2, -1).T, out.residual[0].detach().numpy().ravel(),
+                        rcond=None)[0]
+    assert (c > 0.75).all()  # above 1 the clamp makes the same shape
+
+    def iou(v):
+        a, b = v > 0.5, truth > 0.5
+        return (a & b).sum() / (a | b).sum()
+    assert iou(out.voxels[0].numpy()) > 0.9 > iou(model.meanshape.numpy()) + 0.2
+    # the pose is held (fit_pose_lr = 0): the chosen hypothesis, exactly
+    assert torch.equal(out.pose()["R"], out.network_pose["R"])
+    # each image is fitted on its own: alone or in a batch, the same shape
+    alone = model.infer(images[:1], mask[:1], K[:1], 2.0, 32, 32)
+    torch.testing.assert_close(alone.voxels[0], out.voxels[0], atol=1e-5, rtol=0)
+    # no fit without a mask, with fit=False (validation) or with 0 steps
+    assert model.infer(images).network_voxels is None
+    assert model.infer(images, mask, K, 2.0, 32, 32, fit=False).network_voxels is None
+    for p in model.parameters():
+        assert p.grad is None
+
+
+def test_the_fits_prior_holds_the_shape_towards_the_mean():
+    free = _fit_case(prior=0.0)
+    held = _fit_case(prior=1.0)
+    c_free, c_held = (np.abs(m.infer(_images(2), mask, K, 2.0, 32, 32).residual.detach()
+                             .numpy()).sum() for m, mask, K, *_ in (free, held))
+    assert c_held < 0.8 * c_free
+
+
+def test_the_test_time_fit_refines_the_pose_within_the_elevation_range():
+    from s3d_model import metrics as M
+    from s3d_model.projection import rotation_from_angles
+    shape = _asymmetric_shape()
+    cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, fit_steps=60,
+                      fit_lr=1e-6, fit_pose_lr=1.0)
+    model = network.build_model(cfg, shape, (0.0, 40.0), 64,
+                                basis=np.zeros((1,) + shape.shape, np.float32))
+    mask, K = _mask_of(shape, 60.0, 25.0)
+    _posed(model, [72.0, 50.0], [18.0, 39.0])    # 12° and 10° off in azimuth
+    out = model.infer(_images(2), mask, K, 2.0, 32, 32)
+    truth = rotation_from_angles(torch.full((2,), 60.0), torch.full((2,), 25.0))
+    before = M.rotation_error_deg(out.network_pose["R"], truth)
+    after = M.rotation_error_deg(out.pose()["R"], truth)
+    assert (before > 9.0).all() and (after < 3.0).all(), (before, after)
+    assert ((out.pose()["elevation"] >= 0.0) & (out.pose()["elevation"] <= 40.0)).all()
+    # the chosen hypothesis itself is unchanged: only the chosen pose is refined
+    assert torch.equal(out.pose(out.chosen)["R"], out.network_pose["R"])

@@ -1,0 +1,77 @@
+"""The test-time fit of the shape and the pose to the input's silhouette
+(``[model] fit_steps``).
+
+The network reads the basis coefficients c of the shape and a pose from the
+image; what it learnt across the training instances makes them a good
+start but, at this budget, a loose one (docs/TRAINING.md, "The test-time
+fit").  The input's mask, which the method has at test time as in training
+(it chooses the pose with it), says more about this one object:
+:func:`fit_to_mask` moves c -- and, with a pose step size, the azimuth and
+elevation -- so that V, projected through the pose, matches the mask: the
+training's silhouette L2 for one image, with the training's unit-Gaussian
+prior on c.  Every image is fitted on its own (the loss is a sum over
+images, so an image's answer does not depend on the batch it came in).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .projection import (at_silhouette_size, camera_translation, project_silhouette,
+                         rotation_from_angles)
+
+
+def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
+                steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None):
+    """Basis coefficients (and a pose) fitted to each image's mask.
+
+    compose: dV (B, N, N, N) -> V (B, N, N, N) in [0, 1] (the network's
+    :meth:`~s3d_model.network.S3DNet.compose`); basis: (K, N^3) float, the
+    modes; coefficients: (B, K) the start (the network's c); pose: the start
+    pose, ``azimuth``, ``elevation`` (B,) degrees and ``R`` (B, 3, 3);
+    mask: (B, H, H) in [0, 1], the input's, with its K (B, 3, 3), seen from
+    camera ``distance``; size, depth_samples: the projection's (the run's
+    silhouette size, which must divide H, and samples per ray); steps,
+    prior, lr: Adam steps, weight of mean(c^2) and step size of c; pose_lr:
+    step size of the angles, degrees (0: the pose is held, R as given);
+    elevation_range: (lo, hi) degrees the elevation is kept in; base:
+    (B, N, N, N) a residual held fixed beside the basis part (the
+    decoder's), or None.
+
+    Returns (c (B, K), pose): c float32 and, with ``pose_lr`` > 0, the fitted
+    ``cos``, ``sin``, ``azimuth`` (in [0, 360)), ``elevation`` (B,) and ``R``
+    (B, 3, 3); else
+    ``pose`` as given.  Everything detached.  Runs with gradients even inside
+    ``torch.no_grad()``; only c and the angles are optimised, never a weight
+    of the network.
+    """
+    n = round(basis.shape[1] ** (1 / 3))
+    with torch.enable_grad():
+        target, K_s = at_silhouette_size(mask.float(), K.float(), size)
+        t = camera_translation(len(target), distance, target.device)
+        basis = basis.detach().float()
+        c = coefficients.detach().float().clone().requires_grad_(True)
+        az = pose["azimuth"].detach().float().clone().requires_grad_(pose_lr > 0)
+        el = pose["elevation"].detach().float().clone().requires_grad_(pose_lr > 0)
+        groups = [{"params": [c], "lr": lr}]
+        if pose_lr > 0:
+            groups.append({"params": [az, el], "lr": pose_lr})
+        opt = torch.optim.Adam(groups)
+        for _ in range(steps):
+            dv = (c @ basis).reshape(-1, n, n, n)
+            V = compose(dv if base is None else base.detach() + dv)
+            R = rotation_from_angles(az, el) if pose_lr > 0 else pose["R"].detach().float()
+            sil = project_silhouette(V, K_s, R, t, size, depth_samples)
+            loss = (((sil - target) ** 2).mean((-1, -2)) + prior * (c ** 2).mean(-1)).sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if pose_lr > 0 and elevation_range is not None:
+                with torch.no_grad():
+                    el.clamp_(float(elevation_range[0]), float(elevation_range[1]))
+    if pose_lr <= 0:
+        return c.detach(), pose
+    az, el = torch.remainder(az.detach(), 360.0), el.detach()
+    rad = torch.deg2rad(az)
+    return c.detach(), {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az,
+                        "elevation": el, "R": rotation_from_angles(az, el)}
