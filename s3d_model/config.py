@@ -137,6 +137,13 @@ class ModelConfig(_Config):
     fit_lr: float = setting(0.05, 1e-6, 10.0)
     """Adam's step size for c in the test-time fit (``fit_steps``), in units
     of c (the train shapes' coefficients have unit variance)."""
+    fit_starts: int = setting(1, 1, 32, kind=int)
+    """The fit starts from this many poses per image -- the chosen one and
+    the next hypotheses by the re-projection error of ``pose_select_shape``'s
+    shape -- and keeps the one whose fit ends with the lowest objective, so
+    a wrong choice (a front/back flip) can be taken back where the fitted
+    shape explains the mask better from another hypothesis.  Costs this many
+    fits.  1 = the chosen pose only."""
     fit_pose_lr: float = setting(0.0, 0.0, 45.0)
     """Adam's step size for the azimuth and elevation in the test-time fit,
     degrees: the chosen pose is refined with the shape (the elevation kept
@@ -332,8 +339,9 @@ class TrainConfig(_Config):
         if self.basis_prior and not m.basis_size:
             raise ConfigError("basis_prior needs [model] basis_size > 0")
         if m.fit_steps and not m.basis_size:
-            raise ConfigError("[model] fit_steps needs basis_size > 0 (the fit moves "
-                              "the basis coefficients)")
+            raise ConfigError(f"[model] fit_steps = {m.fit_steps} needs basis_size > 0 (the "
+                              "test-time fit moves the basis coefficients); without a basis "
+                              "set fit_steps = 0")
         if 4 * 2 ** (len(m.decoder_channels) + 1) < 4 * m.residual_upsample:
             raise ConfigError(f"[model] residual_upsample = {m.residual_upsample} is coarser "
                               "than the decoder's first grid (4^3)")
@@ -358,7 +366,7 @@ PRESETS: dict[str, dict] = {
         "checkpoint_every": 3, "lr_decoder": 1e-3, "residual_l2": 0.0, "basis_prior": 1e-3,
         "model": {"width": 0.0625, "decoder_fc": 1024, "pose_hypotheses": 4,
                   "residual_bound": 0.0, "basis_size": 4, "free_residual": False,
-                  "fit_steps": 3, "fit_pose_lr": 0.5},
+                  "fit_steps": 3, "fit_starts": 2, "fit_pose_lr": 0.5},
         "data": {"batch_size": 4, "silhouette_size": 16, "depth_samples": 16,
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
                  "val_views_per_instance": 1, "val_models": 4},
@@ -373,7 +381,11 @@ PRESETS: dict[str, dict] = {
         "checkpoint_every": 250, "lr_encoder": 1e-3, "lr_pose": 1e-3, "lr_decoder": 1e-3,
         "stage2_encoder_lr_scale": 0.1, "residual_l2": 0.0, "basis_prior": 1e-3,
         "model": {"width": 0.25, "pose_hypotheses": 8, "residual_bound": 0.0,
-                  "basis_size": 32, "free_residual": False, "pose_select": "silhouette"},
+                  "basis_size": 32, "free_residual": False, "pose_select": "silhouette",
+                  # fit shape and pose to the input's mask at test time, from the
+                  # 3 best hypotheses (docs/TRAINING.md, "The test-time fit")
+                  "fit_steps": 100, "fit_prior": 1e-2, "fit_lr": 0.05, "fit_starts": 3,
+                  "fit_pose_lr": 0.5},
         "data": {"batch_size": 32, "silhouette_size": 32, "depth_samples": 32,
                  "hypothesis_size": 32, "hypothesis_depth_samples": 16,
                  "val_views_per_instance": 2, "val_models": 64,

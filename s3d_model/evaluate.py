@@ -307,7 +307,7 @@ class Subject:
     None as rendered."""
 
 
-FIT_KEYS = ("fit_steps", "fit_prior", "fit_lr", "fit_pose_lr")
+FIT_KEYS = ("fit_steps", "fit_prior", "fit_lr", "fit_starts", "fit_pose_lr")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -462,7 +462,7 @@ def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
     first = _first_views(P)
     cfg = sub.model.cfg
     return {"fit_steps": cfg.fit_steps, "fit_prior": cfg.fit_prior, "fit_lr": cfg.fit_lr,
-            "fit_pose_lr": cfg.fit_pose_lr, "fit_source": source,
+            "fit_pose_lr": cfg.fit_pose_lr, "fit_starts": cfg.fit_starts, "fit_source": source,
             "iou_network": float(np.mean(E.voxel_iou(P["occupancy_network"], gt, th))),
             "iou_network_threshold": float(th),
             "spread_iou_network": E.shape_spread(P["occupancy_network"][first] > th)}
@@ -906,6 +906,8 @@ def details_markdown(r):
     if r.get("fit_steps"):
         pose = (f"the pose refined with it at {r['fit_pose_lr']:g}° a step"
                 if r.get("fit_pose_lr") else "the pose held")
+        pose += f", from the {r['fit_starts']} best hypotheses" if r.get("fit_starts", 1) > 1 \
+            else ""
         L.append(f"- Test-time fit to each input's mask from the network's answer "
                  f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
                  f"{r['fit_prior']:g}, {pose}; {r['fit_source']}): the network alone "

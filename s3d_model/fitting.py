@@ -38,10 +38,10 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     (B, N, N, N) a residual held fixed beside the basis part (the
     decoder's), or None.
 
-    Returns (c (B, K), pose): c float32 and, with ``pose_lr`` > 0, the fitted
-    ``cos``, ``sin``, ``azimuth`` (in [0, 360)), ``elevation`` (B,) and ``R``
-    (B, 3, 3); else
-    ``pose`` as given.  Everything detached.  Runs with gradients even inside
+    Returns (c (B, K), pose, loss (B,)): c float32; with ``pose_lr`` > 0 the
+    fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)), ``elevation`` (B,)
+    and ``R`` (B, 3, 3), else ``pose`` as given; each image's objective at
+    the end (silhouette L2 + prior term).  Everything detached.  Runs with gradients even inside
     ``torch.no_grad()``; only c and the angles are optimised, never a weight
     of the network.
     """
@@ -57,21 +57,57 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
         if pose_lr > 0:
             groups.append({"params": [az, el], "lr": pose_lr})
         opt = torch.optim.Adam(groups)
-        for _ in range(steps):
+
+        def objective():
             dv = (c @ basis).reshape(-1, n, n, n)
             V = compose(dv if base is None else base.detach() + dv)
             R = rotation_from_angles(az, el) if pose_lr > 0 else pose["R"].detach().float()
             sil = project_silhouette(V, K_s, R, t, size, depth_samples)
-            loss = (((sil - target) ** 2).mean((-1, -2)) + prior * (c ** 2).mean(-1)).sum()
+            return ((sil - target) ** 2).mean((-1, -2)) + prior * (c ** 2).mean(-1)
+
+        for _ in range(steps):
+            loss = objective().sum()
             opt.zero_grad()
             loss.backward()
             opt.step()
             if pose_lr > 0 and elevation_range is not None:
                 with torch.no_grad():
                     el.clamp_(float(elevation_range[0]), float(elevation_range[1]))
+        with torch.no_grad():
+            final = objective()
     if pose_lr <= 0:
-        return c.detach(), pose
+        return c.detach(), pose, final
     az, el = torch.remainder(az.detach(), 360.0), el.detach()
     rad = torch.deg2rad(az)
     return c.detach(), {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az,
-                        "elevation": el, "R": rotation_from_angles(az, el)}
+                        "elevation": el, "R": rotation_from_angles(az, el)}, final
+
+
+def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, size,
+                    depth_samples, steps, prior, lr, pose_lr=0.0, elevation_range=None,
+                    base=None):
+    """:func:`fit_to_mask` from S start poses per image, keeping for each
+    image the start whose fit ends with the lowest objective.
+
+    starts: ``azimuth``, ``elevation`` (B, S) degrees and ``R`` (B, S, 3, 3);
+    the other arguments as :func:`fit_to_mask` (per image; they are repeated
+    S times).  Returns (c (B, K), pose (B,), winner (B,) long index into
+    S); pose has ``cos``, ``sin``, ``azimuth``, ``elevation`` (B,), ``R``
+    (B, 3, 3).  With S = 1 this is :func:`fit_to_mask` from that start.
+    """
+    B, S = starts["azimuth"].shape
+
+    def rep(x):
+        return None if x is None else x.repeat_interleave(S, 0)
+
+    flat = {k: starts[k].reshape(B * S, *starts[k].shape[2:]) for k in ("azimuth", "elevation",
+                                                                       "R")}
+    c, pose, final = fit_to_mask(compose, basis, rep(coefficients), flat, rep(mask), rep(K),
+                                 distance, size, depth_samples, steps, prior, lr, pose_lr,
+                                 elevation_range, rep(base))
+    winner = final.reshape(B, S).argmin(1)
+    pick = torch.arange(B, device=winner.device) * S + winner
+    az, el = pose["azimuth"][pick], pose["elevation"][pick]
+    rad = torch.deg2rad(az)
+    return c[pick], {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az,
+                     "elevation": el, "R": pose["R"][pick]}, winner

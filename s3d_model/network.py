@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .fitting import fit_to_mask
+from .fitting import fit_from_starts
 from .projection import (at_silhouette_size, camera_translation, project_silhouette,
                          rotation_from_cos_sin)
 
@@ -395,7 +395,7 @@ class S3DNet(nn.Module):
         other ``choices`` asked for (for a report of every way to choose);
         then, with ``[model] fit_steps`` and ``fit``, the shape (and with
         ``fit_pose_lr`` the pose) is fitted to the mask from there
-        (:func:`s3d_model.fitting.fit_to_mask`).
+        (:func:`s3d_model.fitting.fit_from_starts`).
         """
         code = self.encode(rgb).float()
         base = self._decoder_residual(code)
@@ -421,14 +421,37 @@ class S3DNet(nn.Module):
         cfg = self.cfg
         if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
                 and distance is not None:
-            c, fitted = fit_to_mask(self.compose, self.basis, coeff, out.pose(), mask, K,
-                                    distance, size, depth_samples, cfg.fit_steps, cfg.fit_prior,
-                                    cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range, base)
+            starts = self._fit_starts(out, V, mask, K, distance, size, depth_samples)
+            c, fitted, _ = fit_from_starts(self.compose, self.basis, coeff, starts, mask, K,
+                                           distance, size, depth_samples, cfg.fit_steps,
+                                           cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr,
+                                           self.elevation_range, base)
             out.network_voxels, out.network_pose = V, out.pose()
             out.residual = self._plus_basis(base, c)
             out.voxels = self.compose(out.residual).float()
             out.fitted_pose = fitted
         return out
+
+    def _fit_starts(self, out, V, mask, K, distance, size, depth_samples):
+        """The test-time fit's start poses (B, S) (``[model] fit_starts``): the
+        chosen pose, then the other hypotheses by the re-projection error of
+        ``pose_select_shape``'s shape."""
+        first = out.pose()
+        hyp = out.hypotheses
+        B, m = hyp["azimuth"].shape
+        S = min(self.cfg.fit_starts, m + (0 if out.chosen in out.choices else 1))
+        starts = {k: first[k][:, None] for k in ("azimuth", "elevation", "R")}
+        if S == 1:
+            return starts
+        shape = V if self.cfg.pose_select_shape == "predicted" else \
+            self.meanshape.expand(B, -1, -1, -1)
+        order = silhouette_errors(shape, K, hyp["R"], distance, mask, size,
+                                  depth_samples).argsort(1)
+        if out.chosen in out.choices:  # a hypothesis: it is the first start already
+            order = order[order != out.choices[out.chosen][:, None]].reshape(B, m - 1)
+        take = order[:, :S - 1]
+        ar = torch.arange(B, device=take.device)[:, None]
+        return {k: torch.cat([starts[k], hyp[k][ar, take]], 1) for k in starts}
 
     def forward(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None):
         """:meth:`infer` as a dict: ``voxels`` (B, N, N, N), ``residual`` and

@@ -118,8 +118,9 @@ def test_example_configs_ship_with_the_package(name):
 def test_no_mean_shape_refuses_what_would_project_it(key):
     section, name = key.split(".")
     # Without the mean shape there is no basis about it: a free residual.
-    # (The cpu preset judges its hypotheses by the mean shape: set back here.)
-    free = {"shape_prior": "none", "basis_size": 0, "free_residual": True}
+    # (The cpu preset judges its hypotheses by the mean shape and fits the
+    # basis at test time: both set back here.)
+    free = {"shape_prior": "none", "basis_size": 0, "free_residual": True, "fit_steps": 0}
     cfg = {"base": "cpu", "basis_prior": 0.0, "model": dict(free),
            "data": {"hypothesis_shape": "predicted"}}
     cfg[section][name] = "meanshape"
@@ -136,3 +137,9 @@ def test_crop_fill_is_off_or_a_fill(tmp_path):
         load_config(path)
     path.write_text('base = "smoke"\n[data]\ncrop_fill = 0.75\n')
     assert load_config(path).data.crop_fill == 0.75
+
+
+def test_the_fit_needs_a_basis():
+    with pytest.raises(ConfigError, match="fit_steps = 100 needs basis_size > 0.*fit_steps = 0"):
+        config_from_dict({"base": "cpu", "basis_prior": 0.0,
+                          "model": {"basis_size": 0, "free_residual": True}})

@@ -266,13 +266,13 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     before = (smoke_run / "threshold.json").read_text() \
         if (smoke_run / "threshold.json").is_file() else None
     fit = tmp_path / "fit.toml"
-    fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\n')
+    fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\nfit_starts = 3\n')
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "fit",
                       "--fit", fit, "--device", "cpu", "--no-pictures")
     assert code == 0, text
     assert "the network alone, before the fit to the mask" in text
     rep = json.loads((tmp_path / "fit" / "report.json").read_text())
-    assert rep["fit_steps"] == 5 and rep["fit_pose_lr"] == 0.5
+    assert rep["fit_steps"] == 5 and rep["fit_pose_lr"] == 0.5 and rep["fit_starts"] == 3
     assert rep["fit_source"] == f"--fit {fit}"
     assert 0.0 <= rep["iou_network"] <= 1.0 and 0.0 <= rep["spread_iou_network"] <= 1.0
     assert "Test-time fit to each input's mask" in (tmp_path / "fit" / "report.md").read_text()

@@ -327,3 +327,28 @@ def test_the_test_time_fit_refines_the_pose_within_the_elevation_range():
     assert ((out.pose()["elevation"] >= 0.0) & (out.pose()["elevation"] <= 40.0)).all()
     # the chosen hypothesis itself is unchanged: only the chosen pose is refined
     assert torch.equal(out.pose(out.chosen)["R"], out.network_pose["R"])
+
+
+def test_several_starts_take_a_wrong_choice_back():
+    from s3d_model import metrics as M
+    from s3d_model.projection import rotation_from_angles
+    shape = _asymmetric_shape()
+    mask, K = _mask_of(shape, 60.0, 25.0)
+    truth = rotation_from_angles(torch.full((2,), 60.0), torch.full((2,), 25.0))
+    errors = {}
+    for starts in (1, 2):
+        cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, pose_hypotheses=2,
+                          pose_select="selector", fit_steps=60, fit_lr=1e-6, fit_pose_lr=1.0,
+                          fit_starts=starts)
+        model = network.build_model(cfg, shape, (0.0, 40.0), 64,
+                                    basis=np.zeros((1,) + shape.shape, np.float32))
+        az = torch.tensor([[210.0, 68.0], [210.0, 68.0]])   # the selector picks the wrong one
+        el = torch.full((2, 2), 25.0)
+        rad = torch.deg2rad(az)
+        pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el,
+                "R": rotation_from_angles(az, el), "logits": torch.tensor([[1.0, 0.0]] * 2)}
+        model.pose = lambda code, pose=pose: pose
+        out = model.infer(_images(2), mask, K, 2.0, 32, 32)
+        assert out.chosen == "selector" and out.network_pose["azimuth"].tolist() == [210.0] * 2
+        errors[starts] = M.rotation_error_deg(out.pose()["R"], truth)
+    assert (errors[1] > 90.0).all() and (errors[2] < 3.0).all(), errors
