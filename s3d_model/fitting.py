@@ -78,9 +78,13 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     if pose_lr <= 0:
         return c.detach(), pose, final
     az, el = torch.remainder(az.detach(), 360.0), el.detach()
+    return c.detach(), _pose(az, el, rotation_from_angles(az, el)), final
+
+
+def _pose(az, el, R):
+    """The pose dict of :meth:`s3d_model.network.Inference.pose` from angles and R."""
     rad = torch.deg2rad(az)
-    return c.detach(), {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az,
-                        "elevation": el, "R": rotation_from_angles(az, el)}, final
+    return {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el, "R": R}
 
 
 def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, size,
@@ -107,7 +111,4 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
                                  elevation_range, rep(base))
     winner = final.reshape(B, S).argmin(1)
     pick = torch.arange(B, device=winner.device) * S + winner
-    az, el = pose["azimuth"][pick], pose["elevation"][pick]
-    rad = torch.deg2rad(az)
-    return c[pick], {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az,
-                     "elevation": el, "R": pose["R"][pick]}, winner
+    return c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]), winner
