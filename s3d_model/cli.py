@@ -229,12 +229,17 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
 @click.option("--points", "n_points", type=int, default=4096, show_default=True,
               help="Points in points.ply.")
 @_device
+@click.option("--fit", "fit", metavar="CONFIG|none", default=None,
+              help="The test-time fit to the mask of CONFIG (a preset: smoke, cpu, paper, or "
+                   "a .toml file; its [model] fit_* keys), or none (the network's answer "
+                   "alone: faster, and what a run without a mask gets), instead of the run's "
+                   "own.")
 @click.option("--no-preview", is_flag=True, help="Skip preview.png.")
 @_quiet_only_errors
 @click.version_option(package_name="s3d")
 @_clean_errors("s3d-predict", _predict_errors)
 def predict_main(run_dir, image, mask, out, size_m, threshold, fill, n_points, device,
-                 no_preview, quiet):
+                 fit, no_preview, quiet):
     """Predict 3D shape and viewpoint from IMAGE (a rendered 64x64 view, a photo
     with --mask, or a folder of images) with the run RUN_DIR; writes
     voxels.npy, mesh.obj, mesh.ply, points.ply, pose.json and preview.png."""
@@ -244,7 +249,7 @@ def predict_main(run_dir, image, mask, out, size_m, threshold, fill, n_points, d
         mask = "auto"
     done, failed = predict(run_dir, image, mask, out, size_m=size_m, threshold=threshold,
                            fill=fill, n_points=n_points, device=device,
-                           preview=not no_preview, progress=not quiet, log=log)
+                           preview=not no_preview, progress=not quiet, log=log, fit=fit)
     if not quiet:
         for d, pose in done:
             click.echo(f"{pose['input']['image']} -> {d}: az {pose['azimuth_deg']:.1f} deg, "

@@ -124,7 +124,8 @@ class ModelConfig(_Config):
     ``s3d-predict`` with a mask or an alpha channel): the network's basis
     coefficients c and its chosen pose are the start of this many Adam steps
     that fit V, projected through the pose, to the mask -- the training's
-    silhouette L2 for one image plus ``fit_prior`` * mean(c^2)
+    silhouette L2 for one image (per unit of the mask's area with
+    ``fit_per_area``) plus ``fit_prior`` * mean(c^2)
     (:func:`s3d_model.fitting.fit_to_mask`).  What the network learnt across
     instances is the start; the fit adds what this one silhouette says.
     Needs ``basis_size`` > 0.  0 = the network's answer as it is (and always
@@ -134,6 +135,12 @@ class ModelConfig(_Config):
     """Weight of the unit-Gaussian prior mean(c^2) in the test-time fit
     (``fit_steps``): it keeps the modes one silhouette cannot see near
     the mean shape."""
+    fit_per_area: bool = setting(False)
+    """The test-time fit's silhouette L2 divided by the mask's area (its
+    share of the image): the prior then weighs the same against a thin
+    object's few pixels as against a bulky one's many, so one ``fit_prior``
+    suits every category (:func:`s3d_model.fitting.misfit`).  False: the
+    training's L2 as it is."""
     fit_lr: float = setting(0.05, 1e-6, 10.0)
     """Adam's step size for c in the test-time fit (``fit_steps``), in units
     of c (the train shapes' coefficients have unit variance)."""
@@ -366,16 +373,18 @@ PRESETS: dict[str, dict] = {
         "checkpoint_every": 3, "lr_decoder": 1e-3, "residual_l2": 0.0, "basis_prior": 1e-3,
         "model": {"width": 0.0625, "decoder_fc": 1024, "pose_hypotheses": 4,
                   "residual_bound": 0.0, "basis_size": 4, "free_residual": False,
-                  "fit_steps": 3, "fit_starts": 2, "fit_pose_lr": 0.5},
+                  "fit_steps": 3, "fit_starts": 2, "fit_pose_lr": 0.5,
+                  "fit_per_area": True},
         "data": {"batch_size": 4, "silhouette_size": 16, "depth_samples": 16,
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
                  "val_views_per_instance": 1, "val_models": 4},
     },
     # The default recipe, on 2 CPU cores (one thread per run, two runs at once:
-    # 37 to 57 min for 600 procedural models, as busy as the machine was).  The shape is the mean shape plus 32 modes of the train
-    # split's voxels (a PCA basis) with a unit-Gaussian prior on their
-    # coefficients, in place of the paper's per-voxel residual: evidence and the
-    # runs behind every value in docs/TRAINING.md.
+    # 37 to 57 min for 600 procedural models, as busy as the machine was).  The
+    # shape is the mean shape plus 32 modes of the train split's voxels (a PCA
+    # basis) with a unit-Gaussian prior on their coefficients, in place of the
+    # paper's per-voxel residual: evidence and the runs behind every value in
+    # docs/TRAINING.md.
     "cpu": {
         "name": "cpu", "steps": 2500, "pose_steps": 1000, "log_every": 10, "val_every": 250,
         "checkpoint_every": 250, "lr_encoder": 1e-3, "lr_pose": 1e-3, "lr_decoder": 1e-3,
@@ -383,9 +392,10 @@ PRESETS: dict[str, dict] = {
         "model": {"width": 0.25, "pose_hypotheses": 8, "residual_bound": 0.0,
                   "basis_size": 32, "free_residual": False, "pose_select": "silhouette",
                   # fit shape and pose to the input's mask at test time, from the
-                  # 3 best hypotheses (docs/TRAINING.md, "The test-time fit")
-                  "fit_steps": 100, "fit_prior": 1e-2, "fit_lr": 0.05, "fit_starts": 3,
-                  "fit_pose_lr": 0.5},
+                  # 3 best hypotheses, the L2 per unit of mask area (docs/TRAINING.md,
+                  # "The test-time fit", "The fit per unit of mask area")
+                  "fit_steps": 100, "fit_prior": 0.05, "fit_per_area": True, "fit_lr": 0.05,
+                  "fit_starts": 3, "fit_pose_lr": 0.5},
         "data": {"batch_size": 32, "silhouette_size": 32, "depth_samples": 32,
                  "hypothesis_size": 32, "hypothesis_depth_samples": 16,
                  "val_views_per_instance": 2, "val_models": 64,

@@ -307,7 +307,7 @@ class Subject:
     None as rendered."""
 
 
-FIT_KEYS = ("fit_steps", "fit_prior", "fit_lr", "fit_starts", "fit_pose_lr")
+FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts", "fit_pose_lr")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -326,16 +326,12 @@ def _fit_keys(value, option):
     return {k: getattr(model, k) for k in FIT_KEYS}
 
 
-def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
-                 device, log, crop=False, pose_select=None, fit=None) -> Subject:
-    """Step 1, the checks: the run, its dataset and the views of both
-    splits, or an :class:`EvalError` saying what does not fit.
-    pose_select: the test-time pose choice instead of the run's ``[model]
-    pose_select``; fit: the test-time fit of another config (a preset name or
-    TOML file: its ``[model] fit_*`` keys) or ``"none"``, instead of the
-    run's (None: the run's own for both)."""
-    dev = device_of(device)
-    ckpt, record, model = open_run(run_dir, dev)
+def override_test_time(model, record, run_dir, pose_select=None, fit=None):
+    """Give ``model`` (of ``record``, the run ``run_dir``) another test-time
+    pose choice (``--pose-select``: a choice's name) or test-time fit
+    (``--fit``: a preset or TOML file whose ``[model] fit_*`` keys are
+    taken, or ``"none"``); None keeps the run's own.  Raises
+    :class:`EvalError` where the result is not a valid config of the run."""
     for option, value, keys in (("--pose-select", pose_select, _pose_select_keys),
                                 ("--fit", fit, _fit_keys)):
         if value is None:
@@ -346,6 +342,19 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
         except ConfigError as e:
             raise EvalError(f"{option} {value} does not fit {run_dir}: {e}") from None
         model.cfg = cfg
+
+
+def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
+                 device, log, crop=False, pose_select=None, fit=None) -> Subject:
+    """Step 1, the checks: the run, its dataset and the views of both
+    splits, or an :class:`EvalError` saying what does not fit.
+    pose_select: the test-time pose choice instead of the run's ``[model]
+    pose_select``; fit: the test-time fit of another config (a preset name or
+    TOML file: its ``[model] fit_*`` keys) or ``"none"``, instead of the
+    run's (None: the run's own for both)."""
+    dev = device_of(device)
+    ckpt, record, model = open_run(run_dir, dev)
+    override_test_time(model, record, run_dir, pose_select, fit)
     try:
         info = dataset_info(dataset_for_run(data_dir, record.category), require_meanshape=False)
     except DataError as e:
@@ -461,7 +470,8 @@ def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
         th = float(threshold)
     first = _first_views(P)
     cfg = sub.model.cfg
-    return {"fit_steps": cfg.fit_steps, "fit_prior": cfg.fit_prior, "fit_lr": cfg.fit_lr,
+    return {"fit_steps": cfg.fit_steps, "fit_prior": cfg.fit_prior,
+            "fit_per_area": cfg.fit_per_area, "fit_lr": cfg.fit_lr,
             "fit_pose_lr": cfg.fit_pose_lr, "fit_starts": cfg.fit_starts, "fit_source": source,
             "iou_network": float(np.mean(E.voxel_iou(P["occupancy_network"], gt, th))),
             "iou_network_threshold": float(th),
@@ -910,7 +920,8 @@ def details_markdown(r):
             else ""
         L.append(f"- Test-time fit to each input's mask from the network's answer "
                  f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
-                 f"{r['fit_prior']:g}, {pose}; {r['fit_source']}): the network alone "
+                 f"{r['fit_prior']:g}{' per unit of mask area' if r.get('fit_per_area') else ''}"
+                 f", {pose}; {r['fit_source']}): the network alone "
                  f"scores IoU {r['iou_network']:.3f} (threshold "
                  f"{r['iou_network_threshold']:g}), spread {r['spread_iou_network']:.3f}, "
                  f"pose Med-Err {_f(r['pose_median_deg_network'], 1)}° / Acc π/6 "

@@ -9,7 +9,9 @@ fit").  The input's mask, which the method has at test time as in training
 :func:`fit_to_mask` moves c -- and, with a pose step size, the azimuth and
 elevation -- so that V, projected through the pose, matches the mask: the
 training's silhouette L2 for one image, with the training's unit-Gaussian
-prior on c.  Every image is fitted on its own (the loss is a sum over
+prior on c -- with ``per_area``, the L2 divided by the mask's area, so
+that the prior weighs as much against a thin airplane's few pixels as
+against a mug's many.  Every image is fitted on its own (the loss is a sum over
 images, so an image's answer does not depend on the batch it came in).
 """
 
@@ -20,9 +22,25 @@ import torch
 from .projection import (at_silhouette_size, camera_translation, project_silhouette,
                          rotation_from_angles)
 
+MIN_AREA = 1e-3
+"""Floor of a mask's area (share of the image) in the per-area data term:
+one pixel of the 32-px loss image, so that a (near) empty mask cannot blow
+the term up."""
+
+
+def misfit(sil, target, per_area=False):
+    """The fit's data term per image: mean over pixels of (sil - target)^2,
+    sil and target (B, H, W) in [0, 1]; with ``per_area`` divided by the
+    target's mean (its area as a share of the image, at least
+    :data:`MIN_AREA`): the squared error per unit of the object's area.
+    Returns (B,)."""
+    l2 = ((sil - target) ** 2).mean((-1, -2))
+    return l2 / target.mean((-1, -2)).clamp_min(MIN_AREA) if per_area else l2
+
 
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
-                steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None):
+                steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None,
+                per_area=False):
     """Basis coefficients (and a pose) fitted to each image's mask.
 
     compose: dV (B, N, N, N) -> V (B, N, N, N) in [0, 1] (the network's
@@ -36,12 +54,13 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     step size of the angles, degrees (0: the pose is held, R as given);
     elevation_range: (lo, hi) degrees the elevation is kept in; base:
     (B, N, N, N) a residual held fixed beside the basis part (the
-    decoder's), or None.
+    decoder's), or None; per_area: the data term per unit of the mask's
+    area (:func:`misfit`).
 
     Returns (c (B, K), pose, loss (B,)): c float32; with ``pose_lr`` > 0 the
     fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)), ``elevation`` (B,)
     and ``R`` (B, 3, 3), else ``pose`` as given; each image's objective at
-    the end (silhouette L2 + prior term).  Everything detached.  Runs with gradients even inside
+    the end (data term + prior term).  Everything detached.  Runs with gradients even inside
     ``torch.no_grad()``; only c and the angles are optimised, never a weight
     of the network.
     """
@@ -63,7 +82,7 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
             V = compose(dv if base is None else base.detach() + dv)
             R = rotation_from_angles(az, el) if pose_lr > 0 else pose["R"].detach().float()
             sil = project_silhouette(V, K_s, R, t, size, depth_samples)
-            return ((sil - target) ** 2).mean((-1, -2)) + prior * (c ** 2).mean(-1)
+            return misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
 
         for _ in range(steps):
             loss = objective().sum()
@@ -89,7 +108,7 @@ def _pose(az, el, R):
 
 def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, size,
                     depth_samples, steps, prior, lr, pose_lr=0.0, elevation_range=None,
-                    base=None):
+                    base=None, per_area=False):
     """:func:`fit_to_mask` from S start poses per image, keeping for each
     image the start whose fit ends with the lowest objective.
 
@@ -108,7 +127,7 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
                                                                        "R")}
     c, pose, final = fit_to_mask(compose, basis, rep(coefficients), flat, rep(mask), rep(K),
                                  distance, size, depth_samples, steps, prior, lr, pose_lr,
-                                 elevation_range, rep(base))
+                                 elevation_range, rep(base), per_area)
     winner = final.reshape(B, S).argmin(1)
     pick = torch.arange(B, device=winner.device) * S + winner
     return c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]), winner

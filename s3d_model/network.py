@@ -425,7 +425,7 @@ class S3DNet(nn.Module):
             c, fitted, _ = fit_from_starts(self.compose, self.basis, coeff, starts, mask, K,
                                            distance, size, depth_samples, cfg.fit_steps,
                                            cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr,
-                                           self.elevation_range, base)
+                                           self.elevation_range, base, cfg.fit_per_area)
             out.network_voxels, out.network_pose = V, out.pose()
             out.residual = self._plus_basis(base, c)
             out.voxels = self.compose(out.residual).float()

@@ -58,7 +58,8 @@ from s3d_data.files import atomic_write_bytes, png_bytes, staged_dir
 
 from . import metrics as E
 from . import viz
-from .evaluate import EvalError, device_of, input_fill, input_intrinsics, open_run
+from .evaluate import (EvalError, device_of, input_fill, input_intrinsics, open_run,
+                       override_test_time)
 from .run import RunRecord
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -131,11 +132,14 @@ class Predictor:
 
 # --------------------------------------------------------------------------- run
 
-def load_predictor(run_dir, device="auto", threshold=None, fill=None) -> Predictor:
-    """The run ``run_dir`` (or its checkpoint file) ready to predict."""
+def load_predictor(run_dir, device="auto", threshold=None, fill=None, fit=None) -> Predictor:
+    """The run ``run_dir`` (or its checkpoint file) ready to predict; fit:
+    the test-time fit of another config (a preset or TOML file, its
+    ``[model] fit_*`` keys) or ``"none"``, instead of the run's own (None)."""
     try:
         dev = device_of(device)
         ckpt, record, model = open_run(run_dir, dev)
+        override_test_time(model, record, run_dir, fit=fit)
     except EvalError as e:
         raise PredictError(str(e)) from None
     if threshold is not None:
@@ -519,7 +523,8 @@ def default_out(image: Path, batch: bool) -> Path:
 
 
 def predict(run_dir, image, mask=None, out=None, *, size_m=None, threshold=None, fill=None,
-            n_points=DEFAULT_POINTS, device="auto", preview=True, progress=False, log=None):
+            n_points=DEFAULT_POINTS, device="auto", preview=True, progress=False, log=None,
+            fit=None):
     """Predict for an image or a folder of images; returns ([(out dir,
     pose)], [(image, reason)] of the images that could not be predicted).
 
@@ -528,7 +533,8 @@ def predict(run_dir, image, mask=None, out=None, *, size_m=None, threshold=None,
     (none, empty, another size, unreadable) is listed with its reason while
     the others complete; their outputs go to ``out/<image stem>/``.  The
     arguments themselves (the run, the folders, the options) are checked
-    before any image is.  mask: a path, a folder of masks, ``"auto"`` or None.
+    before any image is.  mask: a path, a folder of masks, ``"auto"`` or None;
+    fit: another config's test-time fit, or ``"none"`` (:func:`load_predictor`).
     """
     log = log or (lambda msg: None)
     if size_m is not None and not (size_m > 0 and math.isfinite(size_m)):
@@ -542,7 +548,7 @@ def predict(run_dir, image, mask=None, out=None, *, size_m=None, threshold=None,
         raise PredictError(f"{run}: no such run directory")
     batch = Path(image).is_dir()
     pairs = collect_inputs(image, mask)
-    predictor = load_predictor(run, device, threshold, fill)
+    predictor = load_predictor(run, device, threshold, fill, fit)
     out = Path(out) if out is not None else default_out(Path(image), batch)
     stems = [p.name[: -len(p.suffix)] for p, _ in pairs]
     if batch and len(set(stems)) != len(stems):

@@ -2,14 +2,16 @@
 
     python scripts/fit_sweep.py RUN_DIR DATA_DIR SETTING [SETTING ...]
 
-SETTING is ``steps:prior:lr:pose_lr[:starts]`` (the ``[model]`` keys
-``fit_steps``, ``fit_prior``, ``fit_lr``, ``fit_pose_lr`` (0 holds the
-pose), ``fit_starts`` (default 1)).  Every setting fits the same val and
+SETTING is ``steps:prior:lr:pose_lr[:starts[:area]]`` (the ``[model]``
+keys ``fit_steps``, ``fit_prior``, ``fit_lr``, ``fit_pose_lr`` (0 holds the
+pose), ``fit_starts`` (default 1), ``fit_per_area`` (``area``: true;
+``image``, the default: false)).  Every setting fits the same val and
 test views (two per instance, seed 0, as ``s3d-eval``) through the one
 inference path (``S3DNet.infer``, as ``s3d-eval --fit``) and prints the
 val IoU (the one to choose by; each setting's threshold chosen on val),
-the test IoU, the spread of the test shapes and the test pose (Med-Err /
-Acc pi/6).  docs/TRAINING.md ("The test-time fit") quotes it.
+the spread of the val shapes (beside the true val shapes', the spread
+target's reference on val), the test IoU, the spread of the test shapes
+and the test pose (Med-Err / Acc pi/6).  docs/TRAINING.md ("The test-time fit") quotes it.
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ def fitted(sub, views, setting):
     one inference path with the fit of ``setting``."""
     f = setting.split(":")
     keys = {"fit_steps": int(f[0]), "fit_prior": float(f[1]), "fit_lr": float(f[2]),
-            "fit_pose_lr": float(f[3]), "fit_starts": int(f[4]) if len(f) > 4 else 1}
+            "fit_pose_lr": float(f[3]), "fit_starts": int(f[4]) if len(f) > 4 else 1,
+            "fit_per_area": len(f) > 5 and f[5] == "area"}
     model = sub.model
     model.cfg = replace(model.cfg, **keys)
     P = predict_viewset(model, views, sub.device, 64, sub.distance, sub.record.silhouette_size,
@@ -52,19 +55,24 @@ def main(argv=None):
     P, PV = predictions(sub)
     gt_t = sub.test.voxels.numpy()[P["gt_index"]]
     gt_v = sub.val.voxels.numpy()[PV["gt_index"]]
-    first = {}
-    for i, g in enumerate(P["gt_index"]):
-        first.setdefault(int(g), i)
-    first = [first[g] for g in sorted(first)]
+
+    def one_view_each(gt_index):  # the spread counts each instance once, as s3d-eval
+        first = {}
+        for i, g in enumerate(gt_index):
+            first.setdefault(int(g), i)
+        return [first[g] for g in sorted(first)]
+    first, first_v = one_view_each(P["gt_index"]), one_view_each(PV["gt_index"])
 
     def line(label, Vv, Vt, R):
         th, _ = E.choose_threshold(Vv, gt_v)
         pose = E.pose_summary(E.rotation_error_deg(R, P["R_gt"]))
-        return (f"{label}: val {np.mean(E.voxel_iou(Vv, gt_v, th)):.3f} test "
+        return (f"{label}: val {np.mean(E.voxel_iou(Vv, gt_v, th)):.3f} (spread "
+                f"{E.shape_spread(Vv[first_v] > th):.3f}) test "
                 f"{np.mean(E.voxel_iou(Vt, gt_t, th)):.3f} (threshold {th:g}) spread "
                 f"{E.shape_spread(Vt[first] > th):.3f} pose {pose['median_deg']:.1f}° / "
                 f"{pose['acc_pi6']:.2f}")
-    print(f"{argv[0]}: true spread {E.shape_spread(sub.test.voxels.numpy()):.3f}")
+    print(f"{argv[0]}: true spread val {E.shape_spread(sub.val.voxels.numpy()):.3f} test "
+          f"{E.shape_spread(sub.test.voxels.numpy()):.3f}")
     print(line("network", PV["occupancy"], P["occupancy"], P["R"]), flush=True)
     for setting in argv[2:]:
         t0 = time.time()

@@ -154,8 +154,21 @@ def test_batch_mode_over_a_folder(smoke_run, views, tmp_path):
     assert b["input"]["mode"] == "as-is" and b["input"]["mask"] is None
 
 
+def test_the_fit_to_the_mask_is_the_runs_own_unless_told(smoke_run, views, tmp_path):
+    img, mask = _photo(views[0], tmp_path)
+    steps = {}
+    for name, extra in (("own", []), ("none", ["--fit", "none"])):
+        code, text = _cli(smoke_run, img, "--mask", mask, "--out", tmp_path / name,
+                          "--device", "cpu", "--no-preview", *extra)
+        assert code == 0, text
+        steps[name] = json.loads((tmp_path / name / "pose.json").read_text())["fit_steps"]
+    assert steps == {"own": 3, "none": 0}     # the smoke preset fits 3 steps
+    own, none = (np.load(tmp_path / n / "voxels.npy") for n in ("own", "none"))
+    assert not np.array_equal(own, none)
+
+
 @pytest.mark.parametrize("case", ["unreadable", "mask_size", "empty_mask", "foreign_ckpt",
-                                  "missing_run", "no_mask_photo", "missing_image"])
+                                  "missing_run", "no_mask_photo", "missing_image", "bad_fit"])
 def test_bad_input_gets_one_line_and_writes_nothing(case, smoke_run, views, tmp_path):
     img = tmp_path / "view.png"
     Image.fromarray(views[0]["rgb"]).save(img)
@@ -177,6 +190,8 @@ def test_bad_input_gets_one_line_and_writes_nothing(case, smoke_run, views, tmp_
         expect = "not an s3d-train checkpoint"
     elif case == "missing_run":
         run, expect = tmp_path / "no_run", "no such run directory"
+    elif case == "bad_fit":
+        extra, expect = ["--fit", tmp_path / "nosuch.toml"], "nosuch.toml"
     elif case == "no_mask_photo":
         Image.fromarray(np.zeros((40, 60, 3), np.uint8)).save(img)
         expect = "needs --mask"
