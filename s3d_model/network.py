@@ -376,12 +376,17 @@ class S3DNet(nn.Module):
         return {k: v[ar, index] for k, v in pose.items()
                 if k not in ("logits", "student") and v is not None}
 
-    def _by_silhouette(self, pose, shape, mask, K, distance, size, depth_samples):
-        B, m = pose["azimuth"].shape
-        if m == 1:
-            return torch.zeros(B, dtype=torch.long, device=mask.device)
-        return silhouette_errors(shape, K, pose["R"], distance, mask, size,
-                                 depth_samples).argmin(1)
+    def _reprojection_errors(self, cache, name, V, pose, mask, K, distance, size,
+                             depth_samples):
+        """(B, M) :func:`silhouette_errors` of the hypotheses with the shape of
+        choice ``name`` (``silhouette``: V; ``silhouette_meanshape``: the mean
+        shape), computed once per :meth:`infer` call and kept in ``cache``
+        (the choice and the fit's starts both read them)."""
+        if name not in cache:
+            shape = V if name == "silhouette" else self.meanshape.expand(len(V), -1, -1, -1)
+            cache[name] = silhouette_errors(shape, K, pose["R"], distance, mask, size,
+                                            depth_samples)
+        return cache[name]
 
     def infer(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None,
               choices=(), fit=True) -> Inference:
@@ -405,6 +410,7 @@ class S3DNet(nn.Module):
         pose = self.pose(code)
         B = pose["azimuth"].shape[0]
         made = {"selector": self.selector_index(pose)}
+        errors = {}   # re-projection errors per choice, shared by the choice and the fit
         chosen = "student" if self.cfg.pose_select == "student" else "selector"
         if mask is not None and K is not None and distance is not None:
             if size is None or depth_samples is None:
@@ -413,15 +419,16 @@ class S3DNet(nn.Module):
             chosen = test_time_choice(self.cfg)
             for name in dict.fromkeys((chosen, *choices)):
                 if name not in ("selector", "student"):
-                    shape = (V if name == "silhouette"
-                             else self.meanshape.expand(B, -1, -1, -1))
-                    made[name] = self._by_silhouette(pose, shape, mask, K, distance, size,
-                                                     depth_samples)
+                    made[name] = (torch.zeros(B, dtype=torch.long, device=mask.device)
+                                  if pose["azimuth"].shape[1] == 1 else
+                                  self._reprojection_errors(errors, name, V, pose, mask, K,
+                                                            distance, size,
+                                                            depth_samples).argmin(1))
         out = Inference(V, dv, pose, made, chosen, pose.get("student"))
         cfg = self.cfg
         if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
                 and distance is not None:
-            starts = self._fit_starts(out, V, mask, K, distance, size, depth_samples)
+            starts = self._fit_starts(out, errors, V, mask, K, distance, size, depth_samples)
             c, fitted, _ = fit_from_starts(self.compose, self.basis, coeff, starts, mask, K,
                                            distance, size, depth_samples, cfg.fit_steps,
                                            cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr,
@@ -432,10 +439,11 @@ class S3DNet(nn.Module):
             out.fitted_pose = fitted
         return out
 
-    def _fit_starts(self, out, V, mask, K, distance, size, depth_samples):
+    def _fit_starts(self, out, errors, V, mask, K, distance, size, depth_samples):
         """The test-time fit's start poses (B, S) (``[model] fit_starts``): the
         chosen pose, then the other hypotheses by the re-projection error of
-        ``pose_select_shape``'s shape."""
+        ``pose_select_shape``'s shape (from ``errors``, the choice's cache,
+        where the choice already made them)."""
         first = out.pose()
         hyp = out.hypotheses
         B, m = hyp["azimuth"].shape
@@ -443,10 +451,10 @@ class S3DNet(nn.Module):
         starts = {k: first[k][:, None] for k in ("azimuth", "elevation", "R")}
         if S == 1:
             return starts
-        shape = V if self.cfg.pose_select_shape == "predicted" else \
-            self.meanshape.expand(B, -1, -1, -1)
-        order = silhouette_errors(shape, K, hyp["R"], distance, mask, size,
-                                  depth_samples).argsort(1)
+        name = "silhouette" if self.cfg.pose_select_shape == "predicted" else \
+            "silhouette_meanshape"
+        order = self._reprojection_errors(errors, name, V, hyp, mask, K, distance, size,
+                                          depth_samples).argsort(1)
         if out.chosen in out.choices:  # a hypothesis: it is the first start already
             order = order[order != out.choices[out.chosen][:, None]].reshape(B, m - 1)
         take = order[:, :S - 1]
