@@ -470,9 +470,7 @@ def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
         th = float(threshold)
     first = _first_views(P)
     cfg = sub.model.cfg
-    return {"fit_steps": cfg.fit_steps, "fit_prior": cfg.fit_prior,
-            "fit_per_area": cfg.fit_per_area, "fit_lr": cfg.fit_lr,
-            "fit_pose_lr": cfg.fit_pose_lr, "fit_starts": cfg.fit_starts, "fit_source": source,
+    return {**{k: getattr(cfg, k) for k in FIT_KEYS}, "fit_source": source,
             "iou_network": float(np.mean(E.voxel_iou(P["occupancy_network"], gt, th))),
             "iou_network_threshold": float(th),
             "spread_iou_network": E.shape_spread(P["occupancy_network"][first] > th)}

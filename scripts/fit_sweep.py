@@ -11,7 +11,8 @@ inference path (``S3DNet.infer``, as ``s3d-eval --fit``) and prints the
 val IoU (the one to choose by; each setting's threshold chosen on val),
 the spread of the val shapes (beside the true val shapes', the spread
 target's reference on val), the test IoU, the spread of the test shapes
-and the test pose (Med-Err / Acc pi/6).  docs/TRAINING.md ("The test-time fit") quotes it.
+and the test pose (Med-Err / Acc pi/6).  docs/TRAINING.md ("The test-time
+fit") quotes it.
 """
 
 from __future__ import annotations
@@ -30,13 +31,23 @@ from s3d_model import metrics as E  # noqa: E402
 from s3d_model.evaluate import open_subject, predict_viewset, predictions  # noqa: E402
 
 
-def fitted(sub, views, setting):
-    """(V (M, N, N, N), R (M, 3, 3)) of every view of ``views`` through the
-    one inference path with the fit of ``setting``."""
+def parse(setting):
+    """The ``[model]`` fit keys of a SETTING string; ValueError naming it if bad."""
     f = setting.split(":")
-    keys = {"fit_steps": int(f[0]), "fit_prior": float(f[1]), "fit_lr": float(f[2]),
-            "fit_pose_lr": float(f[3]), "fit_starts": int(f[4]) if len(f) > 4 else 1,
-            "fit_per_area": len(f) > 5 and f[5] == "area"}
+    try:
+        if not 4 <= len(f) <= 6 or (len(f) == 6 and f[5] not in ("area", "image")):
+            raise ValueError
+        return {"fit_steps": int(f[0]), "fit_prior": float(f[1]), "fit_lr": float(f[2]),
+                "fit_pose_lr": float(f[3]), "fit_starts": int(f[4]) if len(f) > 4 else 1,
+                "fit_per_area": len(f) > 5 and f[5] == "area"}
+    except ValueError:
+        raise ValueError(f"setting {setting!r}: expected steps:prior:lr:pose_lr"
+                         "[:starts[:area|image]]") from None
+
+
+def fitted(sub, views, keys):
+    """(V (M, N, N, N), R (M, 3, 3)) of every view of ``views`` through the
+    one inference path with the fit ``keys`` (:func:`parse`)."""
     model = sub.model
     model.cfg = replace(model.cfg, **keys)
     P = predict_viewset(model, views, sub.device, 64, sub.distance, sub.record.silhouette_size,
@@ -48,6 +59,11 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) < 3:
         print(__doc__)
+        return 2
+    try:
+        settings = [(a, parse(a)) for a in argv[2:]]
+    except ValueError as e:
+        print(f"fit_sweep: {e}", file=sys.stderr)
         return 2
     torch.manual_seed(0)
     sub = open_subject(argv[0], argv[1], "test", "val", 2, 0, None, "cpu", lambda *a: None,
@@ -74,10 +90,10 @@ def main(argv=None):
     print(f"{argv[0]}: true spread val {E.shape_spread(sub.val.voxels.numpy()):.3f} test "
           f"{E.shape_spread(sub.test.voxels.numpy()):.3f}")
     print(line("network", PV["occupancy"], P["occupancy"], P["R"]), flush=True)
-    for setting in argv[2:]:
+    for setting, keys in settings:
         t0 = time.time()
-        Vv, _ = fitted(sub, sub.val, setting)
-        Vt, R = fitted(sub, sub.test, setting)
+        Vv, _ = fitted(sub, sub.val, keys)
+        Vt, R = fitted(sub, sub.test, keys)
         print(line(setting, Vv, Vt, R) + f" [{time.time() - t0:.0f} s]", flush=True)
     return 0
 
