@@ -155,6 +155,19 @@ class ModelConfig(_Config):
     """Adam's step size for the azimuth and elevation in the test-time fit,
     degrees: the chosen pose is refined with the shape (the elevation kept
     in the dataset's range).  0 = the pose held as chosen."""
+    fit_scale_lr: float = setting(0.0, 0.0, 10.0)
+    """Adam's step size for the log scales s of V along x, y and z in the
+    test-time fit (``fit_steps``; :func:`s3d_model.fitting.stretch`, about
+    the cube's centre): the basis spans only the catalogue's proportions,
+    and a stretch lets the fit follow a taller, thinner or squatter object
+    than any there further.  0 = V is not stretched."""
+    fit_scale_prior: float = setting(0.0, 0.0, 1e6)
+    """Weight of mean(log(s)^2) in the test-time fit with ``fit_scale_lr``:
+    it keeps the stretch near 1 where the silhouette does not ask for one."""
+    fit_scale_axes: str = setting("xyz", choices=("xyz", "width"))
+    """The stretch of ``fit_scale_lr``: ``xyz``, a scale per axis; ``width``,
+    one scale for x and z and one for y (height), so that the depth one
+    silhouette cannot see stretches as its width does."""
     mirror: bool = setting(False)
     """V is made symmetric about the category's mirror plane, V = (V + M V)/2
     (the plane x = 0 or z = 0 measured on the train split's voxels and
@@ -374,7 +387,7 @@ PRESETS: dict[str, dict] = {
         "model": {"width": 0.0625, "decoder_fc": 1024, "pose_hypotheses": 4,
                   "residual_bound": 0.0, "basis_size": 4, "free_residual": False,
                   "fit_steps": 3, "fit_starts": 2, "fit_pose_lr": 0.5,
-                  "fit_per_area": True},
+                  "fit_per_area": True, "fit_scale_lr": 0.02, "fit_scale_prior": 0.1},
         "data": {"batch_size": 4, "silhouette_size": 16, "depth_samples": 16,
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
                  "val_views_per_instance": 1, "val_models": 4},
@@ -395,7 +408,10 @@ PRESETS: dict[str, dict] = {
                   # 3 best hypotheses, the L2 per unit of mask area (docs/TRAINING.md,
                   # "The test-time fit", "The fit per unit of mask area")
                   "fit_steps": 100, "fit_prior": 0.05, "fit_per_area": True, "fit_lr": 0.05,
-                  "fit_starts": 3, "fit_pose_lr": 0.5},
+                  "fit_starts": 3, "fit_pose_lr": 0.5,
+                  # and stretched along x, y, z, so it can follow proportions the
+                  # basis does not span ("The fit's stretch")
+                  "fit_scale_lr": 0.02, "fit_scale_prior": 1.0},
         "data": {"batch_size": 32, "silhouette_size": 32, "depth_samples": 32,
                  "hypothesis_size": 32, "hypothesis_depth_samples": 16,
                  "val_views_per_instance": 2, "val_models": 64,

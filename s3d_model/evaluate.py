@@ -25,6 +25,7 @@ Output (``REPORT_DIR``)::
     predictions.npz      per test view: model_id, view, occupancy (M, N, N, N) float
                          before thresholding, azimuth, elevation, azimuth_gt,
                          elevation_gt (degrees), R, R_gt, iou, pose_err_deg, hausdorff
+                         (and the fit's stretch, scale (M, 3), where it made one)
     predictions_val.npz  the same for the val views (the threshold's sweep)
     examples.png         input | prediction | ground truth, input view and +90 deg az
     azimuth_scatter.png  predicted vs true azimuth
@@ -210,7 +211,8 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
     Returns dict: ``model_id`` (M,) str, ``view`` (M,) int, ``occupancy``
     (M, N, N, N) float32 (before thresholding; with ``[model] fit_steps``
     the fitted V, and the network's own in ``occupancy_network``, its chosen
-    hypothesis in ``R_network``), ``azimuth``, ``elevation``
+    hypothesis in ``R_network``; with ``fit_scale_lr`` its stretch (M, 3)
+    along x, y, z in ``scale``), ``azimuth``, ``elevation``
     (M,) degrees and ``R`` (M, 3, 3) of the run's test-time choice,
     ``hyp_R`` (M, H, 3, 3) of all hypotheses, ``R_selector``, with more
     than one hypothesis ``R_silhouette`` (the re-projection of the run's
@@ -220,7 +222,8 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
     """
     sil = "silhouette_meanshape" if model.cfg.pose_select_shape == "meanshape" else "silhouette"
     acc = {k: [] for k in ("occupancy", "occupancy_network", "azimuth", "elevation", "R",
-                           "R_network", "hyp_R", "R_selector", "R_silhouette", "R_student")}
+                           "R_network", "hyp_R", "R_selector", "R_silhouette", "R_student",
+                           "scale")}
     model.eval()
     with torch.no_grad():
         for idx in batches(len(views), batch_size):
@@ -233,6 +236,8 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
                 acc["occupancy_network"].append(out.network_voxels.cpu().numpy()
                                                 .astype(np.float32))
                 acc["R_network"].append(out.network_pose["R"].double().cpu().numpy())
+            if out.fitted_scale is not None:
+                acc["scale"].append(out.fitted_scale.cpu().numpy().astype(np.float32))
             acc["azimuth"].append(chosen["azimuth"].double().cpu().numpy())
             acc["elevation"].append(chosen["elevation"].double().cpu().numpy())
             acc["R"].append(chosen["R"].double().cpu().numpy())
@@ -307,7 +312,8 @@ class Subject:
     None as rendered."""
 
 
-FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts", "fit_pose_lr")
+FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts", "fit_pose_lr",
+            "fit_scale_lr", "fit_scale_prior", "fit_scale_axes")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -690,7 +696,8 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
 # --------------------------------------------------------------------------- output
 
 _NPZ_KEYS = ("model_id", "view", "occupancy", "azimuth", "elevation", "azimuth_gt",
-             "elevation_gt", "R", "R_gt", "iou", "pose_err_deg", "pose_err_sym_deg", "hausdorff")
+             "elevation_gt", "R", "R_gt", "iou", "pose_err_deg", "pose_err_sym_deg", "hausdorff",
+             "scale")
 
 
 def save_predictions(path, P, threshold):
@@ -916,6 +923,11 @@ def details_markdown(r):
                 if r.get("fit_pose_lr") else "the pose held")
         pose += f", from the {r['fit_starts']} best hypotheses" if r.get("fit_starts", 1) > 1 \
             else ""
+        if r.get("fit_scale_lr"):
+            axes = ("along each axis" if r.get("fit_scale_axes", "xyz") == "xyz" else
+                    "in width (x and z together) and height")
+            pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
+                     f"{r['fit_scale_prior']:g} on the log scales)")
         L.append(f"- Test-time fit to each input's mask from the network's answer "
                  f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
                  f"{r['fit_prior']:g}{' per unit of mask area' if r.get('fit_per_area') else ''}"

@@ -11,13 +11,18 @@ elevation -- so that V, projected through the pose, matches the mask: the
 training's silhouette L2 for one image, with the training's unit-Gaussian
 prior on c -- with ``per_area``, the L2 divided by the mask's area, so
 that the prior weighs as much against a thin airplane's few pixels as
-against a mug's many.  Every image is fitted on its own (the loss is a sum over
-images, so an image's answer does not depend on the batch it came in).
+against a mug's many.  With a scale step size the fit also stretches V
+along each object axis (:func:`stretch`, with its own prior on the log
+scales): the basis spans the catalogue's proportions only, and a stretch
+lets a taller, thinner or squatter object than any there be followed
+further.  Every image is fitted on its own (the loss is a sum over images,
+so an image's answer does not depend on the batch it came in).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from .projection import (at_silhouette_size, camera_translation, project_silhouette,
                          rotation_from_angles)
@@ -38,9 +43,22 @@ def misfit(sil, target, per_area=False):
     return l2 / target.mean((-1, -2)).clamp_min(MIN_AREA) if per_area else l2
 
 
+def stretch(V, log_scale):
+    """V (B, N, N, N) in [0, 1], indexed [x, y, z], stretched about the
+    cube's centre by s = exp(log_scale) (B, 3) along x, y, z:
+    V'(p) = V(p / s), trilinear, zero where p / s leaves the cube (and
+    what s > 1 moves past the cube's faces is cut).  log_scale = 0 gives V
+    exactly (the samples fall on the cell centres).  Differentiable in both."""
+    inv = torch.exp(-log_scale).flip(-1)  # grid_sample's (x, y, z) read V's last axis first
+    theta = torch.cat([torch.diag_embed(inv), inv.new_zeros(len(inv), 3, 1)], -1)
+    grid = F.affine_grid(theta, (len(V), 1, *V.shape[1:]), align_corners=False)
+    return F.grid_sample(V[:, None], grid.to(V.dtype), mode="bilinear", padding_mode="zeros",
+                         align_corners=False)[:, 0]
+
+
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
                 steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None,
-                per_area=False):
+                per_area=False, scale_lr=0.0, scale_prior=0.0, scale_axes="xyz"):
     """Basis coefficients (and a pose) fitted to each image's mask.
 
     compose: dV (B, N, N, N) -> V (B, N, N, N) in [0, 1] (the network's
@@ -55,14 +73,20 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     elevation_range: (lo, hi) degrees the elevation is kept in; base:
     (B, N, N, N) a residual held fixed beside the basis part (the
     decoder's), or None; per_area: the data term per unit of the mask's
-    area (:func:`misfit`).
+    area (:func:`misfit`); scale_lr: step size of the log scales of
+    :func:`stretch` (0: no stretch), scale_prior: weight of mean(log(s)^2)
+    over x, y, z; scale_axes: ``"xyz"`` (three scales apart) or
+    ``"width"`` (one for x and z, one for y: the depth the silhouette cannot
+    see stretches as its width does).
 
-    Returns (c (B, K), pose, loss (B,)): c float32; with ``pose_lr`` > 0 the
-    fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)), ``elevation`` (B,)
-    and ``R`` (B, 3, 3), else ``pose`` as given; each image's objective at
-    the end (data term + prior term).  Everything detached.  Runs with gradients even inside
-    ``torch.no_grad()``; only c and the angles are optimised, never a weight
-    of the network.
+    Returns (c (B, K), pose, loss (B,), log_scale (B, 3)): c float32; with
+    ``pose_lr`` > 0 the fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)),
+    ``elevation`` (B,) and ``R`` (B, 3, 3), else ``pose`` as given; each
+    image's objective at the end (data term + prior terms); the fitted log
+    scales along x, y, z (zeros without ``scale_lr``: V is then not
+    stretched).  Everything detached.  Runs with gradients even inside
+    ``torch.no_grad()``; only c, the angles and the log scales are
+    optimised, never a weight of the network.
     """
     n = round(basis.shape[1] ** (1 / 3))
     with torch.enable_grad():
@@ -72,17 +96,27 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
         c = coefficients.detach().float().clone().requires_grad_(True)
         az = pose["azimuth"].detach().float().clone().requires_grad_(pose_lr > 0)
         el = pose["elevation"].detach().float().clone().requires_grad_(pose_lr > 0)
+        free = c.new_zeros(len(c), 3 if scale_axes == "xyz" else 2).requires_grad_(scale_lr > 0)
+
+        def log_scales():
+            return free if scale_axes == "xyz" else free[:, [0, 1, 0]]
         groups = [{"params": [c], "lr": lr}]
         if pose_lr > 0:
             groups.append({"params": [az, el], "lr": pose_lr})
+        if scale_lr > 0:
+            groups.append({"params": [free], "lr": scale_lr})
         opt = torch.optim.Adam(groups)
 
         def objective():
             dv = (c @ basis).reshape(-1, n, n, n)
             V = compose(dv if base is None else base.detach() + dv)
+            log_s = log_scales()
             R = rotation_from_angles(az, el) if pose_lr > 0 else pose["R"].detach().float()
-            sil = project_silhouette(V, K_s, R, t, size, depth_samples)
-            return misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
+            # the stretch read at the rays' samples: no grid resampled per step
+            sil = project_silhouette(V, K_s, R, t, size, depth_samples,
+                                     scale=torch.exp(log_s) if scale_lr > 0 else None)
+            return (misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
+                    + scale_prior * (log_s ** 2).mean(-1))
 
         for _ in range(steps):
             loss = objective().sum()
@@ -94,10 +128,11 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
                     el.clamp_(float(elevation_range[0]), float(elevation_range[1]))
         with torch.no_grad():
             final = objective()
+            log_s = log_scales()
     if pose_lr <= 0:
-        return c.detach(), pose, final
+        return c.detach(), pose, final, log_s.detach()
     az, el = torch.remainder(az.detach(), 360.0), el.detach()
-    return c.detach(), _pose(az, el, rotation_from_angles(az, el)), final
+    return c.detach(), _pose(az, el, rotation_from_angles(az, el)), final, log_s.detach()
 
 
 def _pose(az, el, R):
@@ -108,15 +143,16 @@ def _pose(az, el, R):
 
 def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, size,
                     depth_samples, steps, prior, lr, pose_lr=0.0, elevation_range=None,
-                    base=None, per_area=False):
+                    base=None, per_area=False, scale_lr=0.0, scale_prior=0.0,
+                    scale_axes="xyz"):
     """:func:`fit_to_mask` from S start poses per image, keeping for each
     image the start whose fit ends with the lowest objective.
 
     starts: ``azimuth``, ``elevation`` (B, S) degrees and ``R`` (B, S, 3, 3);
     the other arguments as :func:`fit_to_mask` (per image; they are repeated
     S times).  Returns (c (B, K), pose (B,), winner (B,) long index into
-    S); pose has ``cos``, ``sin``, ``azimuth``, ``elevation`` (B,), ``R``
-    (B, 3, 3).  With S = 1 this is :func:`fit_to_mask` from that start.
+    S, log_scale (B, 3)); pose has ``cos``, ``sin``, ``azimuth``,
+    ``elevation`` (B,), ``R`` (B, 3, 3).  With S = 1 this is :func:`fit_to_mask` from that start.
     """
     B, S = starts["azimuth"].shape
 
@@ -125,9 +161,11 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
 
     flat = {k: starts[k].reshape(B * S, *starts[k].shape[2:]) for k in ("azimuth", "elevation",
                                                                        "R")}
-    c, pose, final = fit_to_mask(compose, basis, rep(coefficients), flat, rep(mask), rep(K),
-                                 distance, size, depth_samples, steps, prior, lr, pose_lr,
-                                 elevation_range, rep(base), per_area)
+    c, pose, final, log_s = fit_to_mask(compose, basis, rep(coefficients), flat, rep(mask),
+                                        rep(K), distance, size, depth_samples, steps, prior, lr,
+                                        pose_lr, elevation_range, rep(base), per_area, scale_lr,
+                                        scale_prior, scale_axes)
     winner = final.reshape(B, S).argmin(1)
     pick = torch.arange(B, device=winner.device) * S + winner
-    return c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]), winner
+    return (c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]),
+            winner, log_s[pick])

@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .fitting import fit_from_starts
+from .fitting import fit_from_starts, stretch
 from .projection import (at_silhouette_size, camera_translation, project_silhouette,
                          rotation_from_cos_sin)
 
@@ -221,6 +221,9 @@ class Inference:
     fitted_pose: dict | None = None
     """The pose after the fit (the chosen one, refined with ``fit_pose_lr``),
     which :meth:`pose` then returns; None without a fit."""
+    fitted_scale: torch.Tensor | None = None
+    """(B, 3) the fit's stretch of V along x, y, z (``[model] fit_scale_lr``;
+    ``voxels`` is stretched by it, ``residual`` is not), or None without one."""
 
     def pose(self, choice: str | None = None) -> dict:
         """The pose of ``choice`` per image: cos, sin, azimuth, elevation (B,),
@@ -429,13 +432,17 @@ class S3DNet(nn.Module):
         if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
                 and distance is not None:
             starts = self._fit_starts(out, errors, V, mask, K, distance, size, depth_samples)
-            c, fitted, _ = fit_from_starts(self.compose, self.basis, coeff, starts, mask, K,
-                                           distance, size, depth_samples, cfg.fit_steps,
-                                           cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr,
-                                           self.elevation_range, base, cfg.fit_per_area)
+            c, fitted, _, log_s = fit_from_starts(
+                self.compose, self.basis, coeff, starts, mask, K, distance, size, depth_samples,
+                cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
+                base, cfg.fit_per_area, cfg.fit_scale_lr, cfg.fit_scale_prior,
+                cfg.fit_scale_axes)
             out.network_voxels, out.network_pose = V, out.pose()
             out.residual = self._plus_basis(base, c)
             out.voxels = self.compose(out.residual).float()
+            if cfg.fit_scale_lr > 0:
+                out.voxels = stretch(out.voxels, log_s)
+                out.fitted_scale = torch.exp(log_s)
             out.fitted_pose = fitted
         return out
 

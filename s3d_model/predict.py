@@ -25,7 +25,9 @@ Output directory::
                   units (longest side 1); the meshes use the same units
     pose.json     azimuth, elevation (degrees), R (OpenCV, x_cam = R x_obj + t),
                   t, K, the hypotheses, threshold, units, fit_steps (the
-                  steps of the shape's fit to the mask; 0 without a mask)
+                  steps of the shape's fit to the mask; 0 without a mask),
+                  fit_stretch (the fit's stretch of the shape along x, y,
+                  z, ``[model] fit_scale_lr``; null without one)
     preview.png   input | network input | surface from the predicted view, +90, +180 deg
 
 The camera (K from the field of view, the distance), the mean shape and
@@ -407,7 +409,9 @@ def run_network(predictor: Predictor, net_rgb, net_mask=None):
                         "elevation": float(sel["elevation"][i]),
                         "R": sel["R"][i].double().cpu().numpy(), "hypotheses": hyps,
                         "fit_steps": (model.cfg.fit_steps
-                                            if out.network_voxels is not None else 0)})
+                                            if out.network_voxels is not None else 0),
+                        "fit_stretch": (None if out.fitted_scale is None else
+                                        [float(v) for v in out.fitted_scale[i]])})
     return results
 
 
@@ -483,6 +487,7 @@ def prediction_of(result, predictor: Predictor, info, size_m=None, n_points=DEFA
         "hypotheses": result["hypotheses"],
         "threshold": th, "threshold_source": predictor.threshold_source,
         "fit_steps": result.get("fit_steps", 0),
+        "fit_stretch": result.get("fit_stretch"),
         "units": "m" if size_m else "normalised (longest side 1)",
         "size_m": float(size_m) if size_m else None,
         "n_vertices": int(len(verts)), "n_faces": int(len(faces)), "n_points": int(len(pts)),

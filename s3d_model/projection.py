@@ -171,7 +171,8 @@ RAYS = ("max", "drc")
 """How a ray's samples make its silhouette value (:func:`project_silhouette`)."""
 
 
-def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=None, ray="max"):
+def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=None, ray="max",
+                       scale=None):
     """Differentiable silhouettes of voxel grids.
 
     voxels: (B, N, N, N) float occupancy in [0, 1], indexed [i, j, k] <->
@@ -187,6 +188,10 @@ def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=
       the largest sample gets a gradient), or ``drc``, the probability that
       the ray stops in the cube, 1 - prod_s (1 - v_s) (Tulsiani et al.'s
       differentiable ray consistency: every sample gets one).
+    scale: (B, 3) or None: project V stretched about the cube's centre by
+      this much along x, y, z (:func:`s3d_model.fitting.stretch`: each sample
+      point p reads V at p / scale, zero outside the cube) without resampling
+      the grid.
     Returns (B, H, W) in [0, 1] (0 for rays that miss the cube).
     Differentiable w.r.t. voxels, K, R, t.
     """
@@ -195,10 +200,11 @@ def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=
     if ray not in RAYS:
         raise ValueError(f"project_silhouette: ray {ray!r} is not one of {', '.join(RAYS)}")
     with torch.autocast(device_type=voxels.device.type, enabled=False):
-        return _project(voxels, K, R, t, int(image_size), int(depth_samples), chunk_pixels, ray)
+        return _project(voxels, K, R, t, int(image_size), int(depth_samples), chunk_pixels, ray,
+                        scale)
 
 
-def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels, ray):
+def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels, ray, scale=None):
     if voxels.dtype not in (torch.float32, torch.float64):
         voxels = voxels.float()
     B = voxels.shape[0]
@@ -216,6 +222,8 @@ def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels, ray):
         # Points straight in grid_sample's order and scale: 2 * (z, y, x).
         o_g, d_g = 2.0 * origin.flip(-1), 2.0 * d.flip(-1)
         grid = o_g[:, None, None, :] + s[..., None] * d_g[:, :, None, :]  # (B, p, S, 3)
+        if scale is not None:
+            grid = grid / scale.to(dtype).flip(-1)[:, None, None, :]
         occ = _sample_grid(voxels, grid)
         if ray == "drc":
             out.append(1.0 - torch.exp(torch.log1p(-occ.clamp(0.0, 1.0 - 1e-6)).sum(-1)))

@@ -2,10 +2,12 @@
 
     python scripts/fit_sweep.py RUN_DIR DATA_DIR SETTING [SETTING ...]
 
-SETTING is ``steps:prior:lr:pose_lr[:starts[:area]]`` (the ``[model]``
-keys ``fit_steps``, ``fit_prior``, ``fit_lr``, ``fit_pose_lr`` (0 holds the
-pose), ``fit_starts`` (default 1), ``fit_per_area`` (``area``: true;
-``image``, the default: false)).  Every setting fits the same val and
+SETTING is ``steps:prior:lr:pose_lr[:starts[:area[:scale_lr:scale_prior[:axes]]]]``
+(the ``[model]`` keys ``fit_steps``, ``fit_prior``, ``fit_lr``,
+``fit_pose_lr`` (0 holds the pose), ``fit_starts`` (default 1),
+``fit_per_area`` (``area``: true; ``image``, the default: false),
+``fit_scale_lr`` and ``fit_scale_prior`` (default 0: no stretch),
+``fit_scale_axes`` (``xyz``, the default, or ``width``)).  Every setting fits the same val and
 test views (two per instance, seed 0, as ``s3d-eval``) through the one
 inference path (``S3DNet.infer``, as ``s3d-eval --fit``) and prints the
 val IoU (the one to choose by; each setting's threshold chosen on val),
@@ -35,14 +37,18 @@ def parse(setting):
     """The ``[model]`` fit keys of a SETTING string; ValueError naming it if bad."""
     f = setting.split(":")
     try:
-        if not 4 <= len(f) <= 6 or (len(f) == 6 and f[5] not in ("area", "image")):
+        if len(f) not in (4, 5, 6, 8, 9) or (len(f) > 5 and f[5] not in ("area", "image")) \
+                or (len(f) > 8 and f[8] not in ("xyz", "width")):
             raise ValueError
         return {"fit_steps": int(f[0]), "fit_prior": float(f[1]), "fit_lr": float(f[2]),
                 "fit_pose_lr": float(f[3]), "fit_starts": int(f[4]) if len(f) > 4 else 1,
-                "fit_per_area": len(f) > 5 and f[5] == "area"}
+                "fit_per_area": len(f) > 5 and f[5] == "area",
+                "fit_scale_lr": float(f[6]) if len(f) > 6 else 0.0,
+                "fit_scale_prior": float(f[7]) if len(f) > 6 else 0.0,
+                "fit_scale_axes": f[8] if len(f) > 8 else "xyz"}
     except ValueError:
         raise ValueError(f"setting {setting!r}: expected steps:prior:lr:pose_lr"
-                         "[:starts[:area|image]]") from None
+                         "[:starts[:area|image[:scale_lr:scale_prior[:xyz|width]]]]") from None
 
 
 def fitted(sub, views, keys):

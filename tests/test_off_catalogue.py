@@ -48,3 +48,42 @@ def test_off_catalogue_meshes(tmp_path):
         mesh, info = meshes.load(refs[0], src)
         assert np.allclose(info["frame"]["rotation"], np.eye(3))
         assert np.isclose(np.ptp(mesh.vertices, axis=0).max(), 1.0, atol=1e-5)
+
+
+GROUPS_SCRIPT = SCRIPT.with_name("off_catalogue_groups.py")
+gspec = importlib.util.spec_from_file_location("off_catalogue_groups", GROUPS_SCRIPT)
+groups = importlib.util.module_from_spec(gspec)
+gspec.loader.exec_module(groups)
+
+
+def _box(lo, hi, n=16):
+    g = np.zeros((n, n, n), bool)
+    g[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
+    return g
+
+
+def test_off_catalogue_groups_reads_proportions_per_group():
+    tall, squat = _box((6, 0, 6), (10, 16, 10)), _box((0, 6, 0), (16, 10, 16))
+    true = {"off-mug-tall-000": tall, "off-mug-squat-000": squat}
+    # The tall mug predicted as the squat one, the squat one as itself; two views each.
+    P = {"model_id": np.array(["off-mug-tall-000"] * 2 + ["off-mug-squat-000"] * 2),
+         "occupancy": np.stack([squat, squat, squat, squat]).astype(np.float32),
+         "iou": np.array([0.0, 0.0, 1.0, 1.0]), "pose_err_deg": np.array([10.0, 50.0, 5, 5]),
+         "threshold": np.float64(0.5), "scale": np.ones((4, 3), np.float32)}
+    rows = {r["group"]: r for r in groups.group_rows(P, true)}
+    assert rows["tall"]["hw_true"] == 4.0 and rows["tall"]["hw_pred"] == 0.25
+    assert rows["squat"]["hw_pred"] == rows["squat"]["hw_true"] == 0.25
+    assert rows["tall"]["views"] == 2 and rows["tall"]["pose_acc_pi6"] == 0.5
+    assert rows["squat"]["stretch"] == [1.0, 1.0, 1.0]
+    assert len(groups.markdown(list(rows.values()))) == 4
+    assert np.isnan(groups.height_over_width(np.zeros((4, 4, 4), bool)))
+
+
+def test_off_catalogue_groups_refuses_ids_it_did_not_make(tmp_path):
+    try:
+        groups.group_of("mug-0003")
+    except ValueError as e:
+        assert "off-CATEGORY-GROUP-NNN" in str(e)
+    else:
+        raise AssertionError("a catalogue id was taken for an off-catalogue one")
+    assert groups.main([str(tmp_path / "no-report"), str(tmp_path / "no-data")]) == 2

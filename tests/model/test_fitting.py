@@ -1,6 +1,8 @@
 import torch
 
-from s3d_model.fitting import MIN_AREA, misfit
+from s3d_model.fitting import MIN_AREA, fit_to_mask, misfit, stretch
+from s3d_model.projection import (camera_translation, intrinsics, project_silhouette,
+                                  rotation_from_angles)
 
 
 def _square(side, size=32):
@@ -29,3 +31,40 @@ def test_the_per_area_misfit_stays_finite_on_an_empty_mask():
     sil = torch.full((2, 8, 8), 0.5)
     out = misfit(sil, empty, per_area=True)
     assert torch.allclose(out, torch.full((2,), 0.25 / MIN_AREA))
+
+
+def test_the_stretch_is_exact_at_one_and_halves_an_extent_at_one_half():
+    V = torch.zeros(1, 32, 32, 32)
+    V[0, 8:24, 8:24, 8:24] = 1.0
+    assert torch.equal(stretch(V, torch.zeros(1, 3)), V)
+    half = stretch(V, torch.log(torch.tensor([[1.0, 0.5, 1.0]]))) > 0.5
+    ys = half[0].any(2).any(0).nonzero().flatten()
+    xs = half[0].any(2).any(1).nonzero().flatten()
+    assert (int(ys.min()), int(ys.max())) == (12, 19)   # 16 cells -> 8, about the centre
+    assert (int(xs.min()), int(xs.max())) == (8, 23)    # x untouched
+
+
+def test_the_fit_stretches_a_shape_the_basis_cannot_bend_to_the_mask():
+    # The "category" is one box and its basis cannot move it (one zero mode): only
+    # the stretch can follow a taller, thinner object's silhouette.
+    n, size = 32, 32
+    box = torch.zeros(1, n, n, n)
+    box[0, 10:22, 10:22, 10:22] = 1.0
+    true_log_s = torch.log(torch.tensor([[0.7, 1.5, 0.7]]))
+    K = intrinsics(64, 40.0)[None]
+    pose = {"azimuth": torch.tensor([30.0]), "elevation": torch.tensor([20.0])}
+    pose["R"] = rotation_from_angles(pose["azimuth"], pose["elevation"])
+    mask = project_silhouette(stretch(box, true_log_s), K, pose["R"],
+                              camera_translation(1, 2.0), 64, 64)
+    args = (lambda dv: box + dv, torch.zeros(1, n ** 3), torch.zeros(1, 1), pose, mask, K, 2.0,
+            size, 64, 150, 0.0, 0.05)
+    _, _, held, log_s0 = fit_to_mask(*args, per_area=True)
+    _, _, fitted, log_s = fit_to_mask(*args, per_area=True, scale_lr=0.05)
+    assert torch.equal(log_s0, torch.zeros(1, 3))
+    assert float(fitted) < 0.25 * float(held)
+    s = torch.exp(log_s)[0]
+    assert float(s[1]) > 1.3 and float(s[0]) < 0.85 and float(s[2]) < 0.85
+    # In width and height: x and z share one scale, and it still follows.
+    _, _, tied, log_w = fit_to_mask(*args, per_area=True, scale_lr=0.05, scale_axes="width")
+    assert float(log_w[0, 0]) == float(log_w[0, 2]) and float(tied) < 0.25 * float(held)
+    assert float(torch.exp(log_w)[0, 1]) > 1.3

@@ -156,13 +156,16 @@ def test_batch_mode_over_a_folder(smoke_run, views, tmp_path):
 
 def test_the_fit_to_the_mask_is_the_runs_own_unless_told(smoke_run, views, tmp_path):
     img, mask = _photo(views[0], tmp_path)
-    steps = {}
+    steps, stretch = {}, {}
     for name, extra in (("own", []), ("none", ["--fit", "none"])):
         code, text = _cli(smoke_run, img, "--mask", mask, "--out", tmp_path / name,
                           "--device", "cpu", "--no-preview", *extra)
         assert code == 0, text
-        steps[name] = json.loads((tmp_path / name / "pose.json").read_text())["fit_steps"]
+        pose = json.loads((tmp_path / name / "pose.json").read_text())
+        steps[name], stretch[name] = pose["fit_steps"], pose["fit_stretch"]
     assert steps == {"own": 3, "none": 0}     # the smoke preset fits 3 steps
+    assert len(stretch["own"]) == 3 and stretch["own"] != [1.0, 1.0, 1.0]  # and stretches
+    assert stretch["none"] is None
     own, none = (np.load(tmp_path / n / "voxels.npy") for n in ("own", "none"))
     assert not np.array_equal(own, none)
 

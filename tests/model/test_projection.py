@@ -197,3 +197,19 @@ def test_drc_rays_stop_with_the_probability_of_their_samples():
     assert reached["drc"] == 32 and reached["max"] < 16
     with pytest.raises(ValueError, match="ray"):
         project_silhouette(V, K, R, t, 16, 32, ray="mean")
+
+
+def test_a_stretched_projection_is_the_projection_of_the_stretched_grid():
+    from s3d_model.fitting import stretch
+    from s3d_model.projection import camera_translation, intrinsics, rotation_from_angles
+    V = torch.zeros(2, 32, 32, 32)
+    V[:, 8:24, 10:22, 12:20] = 1.0
+    s = torch.tensor([[0.6, 1.3, 0.8], [1.2, 0.7, 1.0]])
+    K = intrinsics(32, 40.0).expand(2, 3, 3)
+    R = rotation_from_angles(torch.tensor([30.0, 200.0]), torch.tensor([20.0, 5.0]))
+    t = camera_translation(2, 2.0)
+    direct = project_silhouette(V, K, R, t, 32, 64, scale=s)
+    resampled = project_silhouette(stretch(V, torch.log(s)), K, R, t, 32, 64)
+    plain = project_silhouette(V, K, R, t, 32, 64)
+    assert (direct - resampled).abs().mean() < 0.01      # one interpolation fewer, that is all
+    assert (direct - plain).abs().mean() > 0.03

@@ -1,0 +1,131 @@
+"""An s3d-eval report on off-catalogue models, per group: does the shape
+follow the input's proportions where the catalogue has none like them?
+
+    .venv/bin/python scripts/off_catalogue_groups.py REPORT_DIR DATA_DIR [REPORT_DIR ...]
+
+REPORT_DIR is ``s3d-eval RUN --data DATA_DIR --split train --out
+REPORT_DIR`` on a dataset rendered from ``scripts/off_catalogue.py``'s
+meshes (model ids ``off-CATEGORY-GROUP-NNN``); DATA_DIR gives the true
+voxels.  Prints one markdown row per group: views, mean IoU, the median
+height / width of the occupied box (y extent over the larger of the x and
+z extents, in cells) of the predictions (at the report's threshold) and of
+the true shapes, the spread of both (mean pairwise IoU, one view per
+model), pose Med-Err / Acc pi/6 and, where the fit stretched V
+(``[model] fit_scale_lr``), the median stretch along x, y, z.
+docs/TRAINING.md ("Generalisation", "The fit's stretch") quotes it.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from s3d_model import metrics as E  # noqa: E402
+from s3d_model.data import DataError, dataset_info, load_views  # noqa: E402
+
+
+def height_over_width(grid) -> float:
+    """y extent over the larger of the x and z extents of the occupied cells
+    of ``grid`` (N, N, N) bool, indexed [x, y, z]; nan when it is empty."""
+    occ = np.argwhere(grid)
+    if len(occ) == 0:
+        return float("nan")
+    ext = occ.max(0) - occ.min(0) + 1
+    return float(ext[1] / max(ext[0], ext[2]))
+
+
+def group_of(model_id: str) -> str:
+    """``off-mug-tall-003`` -> ``tall``; ValueError for an id not made by
+    scripts/off_catalogue.py."""
+    parts = str(model_id).split("-")
+    if len(parts) != 4 or parts[0] != "off":
+        raise ValueError(f"model id {model_id!r} is not off-CATEGORY-GROUP-NNN "
+                         "(scripts/off_catalogue.py)")
+    return parts[2]
+
+
+def group_rows(P, true_voxels) -> list[dict]:
+    """Per group, the numbers of the table.  P: predictions.npz's arrays
+    (``model_id``, ``occupancy`` (M, N, N, N), ``iou``, ``pose_err_deg``
+    (M,), ``threshold``, optionally ``scale`` (M, 3)); true_voxels: {model
+    id: (N, N, N) bool}.  Groups in the order they first appear."""
+    th = float(P["threshold"])
+    groups = defaultdict(list)
+    for i, m in enumerate(P["model_id"]):
+        groups[group_of(m)].append(i)
+    rows = []
+    for g, ix in groups.items():
+        pred = np.asarray(P["occupancy"])[ix] > th
+        gt = np.stack([true_voxels[str(P["model_id"][i])] for i in ix])
+        first = {}  # the spread counts each model once, as s3d-eval
+        for j, i in enumerate(ix):
+            first.setdefault(str(P["model_id"][i]), j)
+        first = list(first.values())
+        pose = E.pose_summary(np.asarray(P["pose_err_deg"])[ix])
+        row = {"group": g, "views": len(ix), "iou": float(np.mean(np.asarray(P["iou"])[ix])),
+               "hw_pred": float(np.nanmedian([height_over_width(p) for p in pred])),
+               "hw_true": float(np.nanmedian([height_over_width(t) for t in gt])),
+               "spread_pred": E.shape_spread(pred[first]), "spread_true": E.shape_spread(gt[first]),
+               "pose_median_deg": pose["median_deg"], "pose_acc_pi6": pose["acc_pi6"]}
+        if "scale" in P:
+            row["stretch"] = [float(v) for v in np.median(np.asarray(P["scale"])[ix], 0)]
+        rows.append(row)
+    return rows
+
+
+def markdown(rows) -> list[str]:
+    stretch = any("stretch" in r for r in rows)
+    head = ("| group | views | IoU | height/width: predicted | true | spread: predicted | true | "
+            "pose Med-Err / Acc π/6 |" + (" stretch x / y / z |" if stretch else ""))
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        line = (f"| {r['group']} | {r['views']} | {r['iou']:.3f} | {r['hw_pred']:.2f} | "
+                f"{r['hw_true']:.2f} | {r['spread_pred']:.3f} | {r['spread_true']:.3f} | "
+                f"{r['pose_median_deg']:.1f}° / {r['pose_acc_pi6']:.2f} |")
+        if stretch:
+            line += " " + " / ".join(f"{v:.2f}" for v in r.get("stretch", [])) + " |"
+        lines.append(line)
+    return lines
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) < 2 or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    reports, data = [argv[0], *argv[2:]], argv[1]
+    try:
+        views = load_views(dataset_info(data, require_meanshape=False), "train")
+    except DataError as e:
+        print(f"off_catalogue_groups: {data}: {e}", file=sys.stderr)
+        return 2
+    true = {m: views.voxels[i].numpy() > 0.5 for i, m in enumerate(views.model_ids)}
+    for d in reports:
+        path = Path(d) / "predictions.npz"
+        if not path.is_file():
+            print(f"off_catalogue_groups: {path}: not found (run s3d-eval RUN --data {data} "
+                  f"--split train --out {d} first)", file=sys.stderr)
+            return 2
+        P = dict(np.load(path))
+        try:
+            missing = sorted({str(m) for m in P["model_id"]} - set(true))
+            if missing:
+                raise ValueError(f"{len(missing)} models not in {data}'s train split "
+                                 f"(first {missing[0]}): another dataset's report?")
+            rows = group_rows(P, true)
+        except ValueError as e:
+            print(f"off_catalogue_groups: {path}: {e}", file=sys.stderr)
+            return 2
+        print(f"{d} (threshold {float(P['threshold']):g}; all views: IoU "
+              f"{float(np.mean(P['iou'])):.3f})")
+        print("\n".join(markdown(rows)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
