@@ -302,6 +302,11 @@ def _shape_lines(by, cats, order, label, first):
     for m in order:
         cells = [_fmt(by[(c, m)]["iou"], 3) if (c, m) in by else "—" for c in cats]
         lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
+    gains = [f"{label[m]}: " + ", ".join(
+        f"{c} {by[(c, m)]['iou'] - first[c]['meanshape_iou']:+.3f}" for c in cats if (c, m) in by)
+        for m in order]
+    lines += ["", "Gain over the mean shape (IoU minus the mean shape's): " + "; ".join(gains)
+              + "."]
     lines.append("")
     lines.append("### Table 1c: spread of the predicted shapes, mean pairwise voxel IoU of "
                  "the test instances (1.0: one shape for every input)")

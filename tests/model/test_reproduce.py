@@ -93,6 +93,8 @@ def test_protocol_end_to_end_then_resumed(mug_dataset, tmp_path):
     assert done["pictures"] == [out / "eval" / f"mug-{m}" for m in sorted(methods)]
     ms = by_label["mug-selfsup"]["meanshape_iou"]
     assert f"| Mean shape | {ms:.3f} |" in text
+    gain = by_label["mug-selfsup"]["iou"] - ms
+    assert f"Ours: silhouettes only: mug {gain:+.3f}" in text.split("### Table 1c")[0]
     assert "| Ours: silhouettes only | " in text and "14.6 / 0.70" in text
     assert (out / "meanshape" / "mug.png").is_file() and (out / "meanshape" / "mug.obj").is_file()
     assert not (out / "data" / "mug" / "meanshape.png").exists()  # the dataset is untouched
