@@ -18,6 +18,7 @@ docs/TRAINING.md ("Generalisation", "The fit's stretch") quotes it.
 from __future__ import annotations
 
 import sys
+import zipfile
 from collections import defaultdict
 from pathlib import Path
 
@@ -78,6 +79,20 @@ def group_rows(P, true_voxels) -> list[dict]:
     return rows
 
 
+def read_predictions(path) -> dict:
+    """The arrays of an s3d-eval predictions.npz; ValueError saying why
+    where the file cannot be read or lacks what :func:`group_rows` needs."""
+    try:
+        P = dict(np.load(path))
+    except (OSError, ValueError, zipfile.BadZipFile) as e:
+        raise ValueError(f"not a readable .npz ({e})") from None
+    absent = [k for k in ("model_id", "occupancy", "iou", "pose_err_deg", "threshold")
+              if k not in P]
+    if absent:
+        raise ValueError(f"no {', '.join(absent)}: not an s3d-eval predictions.npz")
+    return P
+
+
 def markdown(rows) -> list[str]:
     stretch = any("stretch" in r for r in rows)
     head = ("| group | views | IoU | height/width: predicted | true | spread: predicted | true | "
@@ -111,8 +126,8 @@ def main(argv=None) -> int:
             print(f"off_catalogue_groups: {path}: not found (run s3d-eval RUN --data {data} "
                   f"--split train --out {d} first)", file=sys.stderr)
             return 2
-        P = dict(np.load(path))
         try:
+            P = read_predictions(path)
             missing = sorted({str(m) for m in P["model_id"]} - set(true))
             if missing:
                 raise ValueError(f"{len(missing)} models not in {data}'s train split "

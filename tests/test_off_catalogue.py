@@ -87,3 +87,17 @@ def test_off_catalogue_groups_refuses_ids_it_did_not_make(tmp_path):
     else:
         raise AssertionError("a catalogue id was taken for an off-catalogue one")
     assert groups.main([str(tmp_path / "no-report"), str(tmp_path / "no-data")]) == 2
+
+
+def test_off_catalogue_groups_names_a_bad_predictions_file(tmp_path):
+    bad = tmp_path / "predictions.npz"
+    bad.write_bytes(b"not a zip")
+    other = tmp_path / "other.npz"
+    np.savez(other, model_id=np.array(["off-mug-tall-000"]))
+    for path, why in ((bad, "not a readable .npz"), (other, "no occupancy")):
+        try:
+            groups.read_predictions(path)
+        except ValueError as e:
+            assert why in str(e)
+        else:
+            raise AssertionError(f"{path.name} was taken for a report")
