@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from s3d_model import metrics as E  # noqa: E402
+from s3d_model.config import ConfigError, ModelConfig  # noqa: E402
 from s3d_model.evaluate import open_subject, predict_viewset, predictions  # noqa: E402
 
 
@@ -37,10 +37,9 @@ def parse(setting):
     """The ``[model]`` fit keys of a SETTING string; ValueError naming it if bad."""
     f = setting.split(":")
     try:
-        if len(f) not in (4, 5, 6, 8, 9) or (len(f) > 5 and f[5] not in ("area", "image")) \
-                or (len(f) > 8 and f[8] not in ("xyz", "width")):
+        if len(f) not in (4, 5, 6, 8, 9) or (len(f) > 5 and f[5] not in ("area", "image")):
             raise ValueError
-        return {"fit_steps": int(f[0]), "fit_prior": float(f[1]), "fit_lr": float(f[2]),
+        keys = {"fit_steps": int(f[0]), "fit_prior": float(f[1]), "fit_lr": float(f[2]),
                 "fit_pose_lr": float(f[3]), "fit_starts": int(f[4]) if len(f) > 4 else 1,
                 "fit_per_area": len(f) > 5 and f[5] == "area",
                 "fit_scale_lr": float(f[6]) if len(f) > 6 else 0.0,
@@ -49,13 +48,18 @@ def parse(setting):
     except ValueError:
         raise ValueError(f"setting {setting!r}: expected steps:prior:lr:pose_lr"
                          "[:starts[:area|image[:scale_lr:scale_prior[:xyz|width]]]]") from None
+    try:  # ranges and choices from the config's own fields, one place for them
+        ModelConfig().replace(**keys)
+    except ConfigError as e:
+        raise ValueError(f"setting {setting!r}: {e}") from None
+    return keys
 
 
 def fitted(sub, views, keys):
     """(V (M, N, N, N), R (M, 3, 3)) of every view of ``views`` through the
     one inference path with the fit ``keys`` (:func:`parse`)."""
     model = sub.model
-    model.cfg = replace(model.cfg, **keys)
+    model.cfg = model.cfg.replace(**keys)
     P = predict_viewset(model, views, sub.device, 64, sub.distance, sub.record.silhouette_size,
                         sub.record.depth_samples)
     return P["occupancy"], P["R"]
