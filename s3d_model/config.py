@@ -221,6 +221,19 @@ class DataConfig(_Config):
     The network then never sees the object's apparent size or place, as with
     photos, and the loss sees the object at more pixels; ``s3d-eval`` and
     ``s3d-predict`` crop at the same fill."""
+    aspect_jitter: float = setting(0.0, 0.0, 1.0)
+    """Largest |log aspect| of the stretch each training image and its mask
+    get at every step (:func:`s3d_model.data.stretch_images`, about the
+    principal point, the area kept, K stretched with them so the silhouette
+    loss stays exact): the network sees objects taller, wider and squatter
+    than the catalogue makes yet is asked for their true shape and pose, so
+    its pose does not hang on the catalogue's proportions.  0 = images as
+    rendered; 0.69 = aspects from 1/2 to 2."""
+    aspect_keep: str = setting("area", choices=("area", "longest"))
+    """What ``aspect_jitter``'s stretch keeps: the image's ``area`` (one axis
+    grows as the other shrinks), or its ``longest`` axis (the other only
+    shrinks, as a taller or squatter mesh normalised to a longest side of 1
+    looks)."""
     hypothesis_shape: str = setting("predicted", choices=("predicted", "meanshape"))
     """The shape projected to score the hypotheses in training: the
     ``predicted`` V, or the ``meanshape`` (as in stage 1, where V is the mean
@@ -390,7 +403,7 @@ PRESETS: dict[str, dict] = {
                   "fit_per_area": True, "fit_scale_lr": 0.02, "fit_scale_prior": 0.1},
         "data": {"batch_size": 4, "silhouette_size": 16, "depth_samples": 16,
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
-                 "val_views_per_instance": 1, "val_models": 4},
+                 "val_views_per_instance": 1, "val_models": 4, "aspect_jitter": 0.69},
     },
     # The default recipe, on 2 CPU cores (one thread per run, two runs at once:
     # 37 to 57 min for 600 procedural models, as busy as the machine was).  The
@@ -417,7 +430,12 @@ PRESETS: dict[str, dict] = {
                  "val_views_per_instance": 2, "val_models": 64,
                  # the mean shape judges the hypotheses: a V bent to a wrong
                  # pose cannot win it (pose better on all three categories)
-                 "hypothesis_shape": "meanshape"},
+                 "hypothesis_shape": "meanshape",
+                 # every training view stretched to aspects 1/2 to 2, K with it, so
+                 # the pose does not hang on the catalogue's proportions ("Aspect
+                 # jitter": mug and chair better, airplane a little worse, no
+                 # stage-2 drift on any)
+                 "aspect_jitter": 0.69},
     },
     # The paper's recipe as the authors' released inference code
     # (mees/self-supervised-3D, ss3d/imageTo3D.py) builds it: FC 1024/1024/512

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from s3d_data import shards
 from s3d_data.cameras import stable_hash
@@ -95,13 +96,18 @@ class ViewSet:
     def has_voxels(self):
         return self.voxels is not None
 
-    def batch(self, index, device="cpu", silhouette_size=None):
+    def batch(self, index, device="cpu", silhouette_size=None, stretch=None):
         """Tensors of the views ``index`` (long tensor) on ``device``; the
-        masks box-filtered to ``silhouette_size`` and K scaled to it."""
+        masks box-filtered to ``silhouette_size`` and K scaled to it.
+        stretch: None, or (B, 2) float, each image and mask stretched by
+        (sx, sy) about the principal point with K to match
+        (:func:`stretch_images`) before the box filter."""
         index = torch.as_tensor(index, dtype=torch.long)
-        mask, K = at_silhouette_size(self.mask[index], self.K[index],
-                                     silhouette_size or self.mask.shape[-1])
-        out = {"rgb": self.rgb[index], "mask": mask, "K": K, "index": index}
+        rgb, mask, K = self.rgb[index], self.mask[index], self.K[index]
+        if stretch is not None:
+            rgb, mask, K = stretch_images(rgb, mask, K, stretch)
+        mask, K = at_silhouette_size(mask, K, silhouette_size or self.mask.shape[-1])
+        out = {"rgb": rgb, "mask": mask, "K": K, "index": index}
         for name in ("R", "t", "azimuth", "elevation"):
             value = getattr(self, name)
             if value is not None:
@@ -110,6 +116,57 @@ class ViewSet:
             out["voxels"] = self.voxels[self.model_index[index]]
         return {k: (v.to(device) if torch.is_tensor(v) and k != "index" else v)
                 for k, v in out.items()}
+
+
+def stretch_images(rgb, mask, K, stretch):
+    """Images and masks stretched along the image's axes about the principal
+    point, and the camera that makes the stretch exact.
+
+    rgb (B, H, W, 3) uint8, mask (B, H, W) float in [0, 1], K (B, 3, 3);
+    stretch (B, 2) float (sx, sy) > 0.  A pixel at u goes to
+    cx + sx (u - cx) (v likewise with sy), so K' = S K, S that map (fx and fy times
+    sx and sy, the principal point kept): K', R, t project the object exactly onto the
+    stretched mask (the silhouette loss stays exact), while the image shows
+    an object taller or wider than it is.  Bilinear; what comes from outside
+    the frame repeats the border (the background).  Returns (rgb, mask, K)
+    of the input's dtypes and shapes.
+    """
+    B, H, W = mask.shape
+    s = torch.as_tensor(stretch, dtype=torch.float32)
+    K = K.clone().float()
+    # Normalised grid coordinates of the principal point (pixel [u, u+1)).
+    c = torch.stack([2 * K[:, 0, 2] / W - 1, 2 * K[:, 1, 2] / H - 1], dim=1)     # (B, 2)
+    ys = (torch.arange(H, dtype=torch.float32) + 0.5) * 2 / H - 1
+    xs = (torch.arange(W, dtype=torch.float32) + 0.5) * 2 / W - 1
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    out = torch.stack([gx, gy], dim=-1)[None]                                   # (1, H, W, 2)
+    src = c[:, None, None] + (out - c[:, None, None]) / s[:, None, None]
+    img = torch.cat([rgb.float().permute(0, 3, 1, 2), mask.float()[:, None]], dim=1)
+    warped = F.grid_sample(img, src, mode="bilinear", padding_mode="border", align_corners=False)
+    rgb_out = warped[:, :3].round().clamp(0, 255).to(rgb.dtype).permute(0, 2, 3, 1).contiguous()
+    mask_out = warped[:, 3].clamp(0, 1).to(mask.dtype)
+    K[:, 0, 0] *= s[:, 0]
+    K[:, 1, 1] *= s[:, 1]
+    K[:, 0, 1] *= s[:, 0]
+    return rgb_out, mask_out, K
+
+
+def stretch_draw(n, max_log_aspect, rng, keep="area"):
+    """(n, 2) float32 stretches (sx, sy) of aspect sy/sx = exp(a), a drawn
+    uniformly in [-max_log_aspect, max_log_aspect] from ``rng`` (a
+    :class:`numpy.random.Generator`).  keep: ``"area"``, (exp(-a/2),
+    exp(a/2)); ``"longest"``, the longer axis kept at 1 and the other shrunk,
+    (min(1, exp(-a)), min(1, exp(a))), as a mesh stretched and normalised
+    again to a longest side of 1 (CONVENTIONS) would look, never leaving the
+    frame."""
+    a = rng.uniform(-max_log_aspect, max_log_aspect, size=n)
+    if keep == "area":
+        s = np.stack([np.exp(-a / 2), np.exp(a / 2)], axis=1)
+    elif keep == "longest":
+        s = np.minimum(1.0, np.stack([np.exp(-a), np.exp(a)], axis=1))
+    else:
+        raise ValueError(f"stretch_draw: keep {keep!r}")
+    return torch.from_numpy(s.astype(np.float32))
 
 
 def crop_views(views: ViewSet, fill: float, camera: str = "kept") -> ViewSet:

@@ -360,7 +360,10 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
     run's (None: the run's own for both)."""
     dev = device_of(device)
     ckpt, record, model = open_run(run_dir, dev)
+    own_fit = {k: getattr(model.cfg, k) for k in FIT_KEYS}
     override_test_time(model, record, run_dir, pose_select, fit)
+    if fit is not None and {k: getattr(model.cfg, k) for k in FIT_KEYS} == own_fit:
+        fit = None  # the run's own fit under another name: its threshold goes with the run
     try:
         info = dataset_info(dataset_for_run(data_dir, record.category), require_meanshape=False)
     except DataError as e:

@@ -66,7 +66,7 @@ from s3d_data.meanshape import shape_basis
 from . import metrics as M
 from .config import TrainConfig, load_config
 from .data import (DataError, DatasetInfo, EpochSampler, ViewSet, crop_views, dataset_info,
-                   load_views)
+                   load_views, stretch_draw)
 from .losses import LOSSES
 from .network import build_model, decoder_resolution
 from .run import CHECKPOINT, CHECKPOINT_FORMAT, CONFIG, METRICS, SUMMARY, RunCamera, RunError
@@ -417,7 +417,12 @@ class Training:
         idx = self.sampler.next()
         if self.world > 1:
             idx = idx[self.rank::self.world]
-        batch = self.data.train.batch(idx, self.dev, cfg.data.silhouette_size)
+        stretch = None
+        if cfg.data.aspect_jitter > 0:
+            # Drawn from (seed, step), so a resumed run draws the same.
+            rng = np.random.default_rng([cfg.seed, self.step, 0xA5EC7])
+            stretch = stretch_draw(len(idx), cfg.data.aspect_jitter, rng, cfg.data.aspect_keep)
+        batch = self.data.train.batch(idx, self.dev, cfg.data.silhouette_size, stretch=stretch)
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.use_amp):
             loss, parts = self.loss_fn(self.model, batch, cfg, stage, self.distance)
         loss_value = float(loss.detach())

@@ -140,3 +140,39 @@ def test_crop_views_refuses_a_view_with_an_empty_mask(mug_dataset):
     views.mask[0] = 0.0
     with pytest.raises(DataError, match="empty mask"):
         crop_views(views, 0.5)
+
+
+def test_stretch_images_keeps_the_true_camera_exact(mug_dataset):
+    from dataclasses import replace
+    from s3d_model.data import stretch_images
+    views = load_views(dataset_info(mug_dataset), "test", 2, 0)
+    n = len(views)
+    rgb, mask, K = stretch_images(views.rgb, views.mask, views.K, torch.ones(n, 2))
+    assert torch.equal(rgb, views.rgb) and torch.allclose(mask, views.mask, atol=1e-6)
+    assert torch.equal(K, views.K)
+    as_rendered = _projection_iou(views)
+    s = torch.tensor([[0.75, 1.33], [1.3, 0.77]]).repeat(n, 1)[:n]
+    rgb, mask, K = stretch_images(views.rgb, views.mask, views.K, s)
+    assert rgb.dtype == torch.uint8 and rgb.shape == views.rgb.shape
+    assert torch.allclose(K[:, 0, 0], views.K[:, 0, 0] * s[:, 0])
+    assert torch.allclose(K[:, 1, 1], views.K[:, 1, 1] * s[:, 1])
+    assert torch.equal(K[:, :2, 2], views.K[:, :2, 2])      # about the principal point
+    stretched = replace(views, rgb=rgb, mask=mask, K=K)
+    assert _projection_iou(stretched) > as_rendered - 0.03  # K' projects onto the new mask
+    assert _projection_iou(replace(views, rgb=rgb, mask=mask)) < as_rendered - 0.1
+    # taller: the mask's rows grow, its columns shrink
+    rows = lambda m: int((m >= 0.5).any(dim=1).sum())
+    cols = lambda m: int((m >= 0.5).any(dim=0).sum())
+    assert rows(mask[0]) > rows(views.mask[0]) and cols(mask[0]) < cols(views.mask[0])
+
+
+def test_stretch_draw_is_seeded_and_keeps_the_area():
+    from s3d_model.data import stretch_draw
+    a = stretch_draw(500, 0.69, np.random.default_rng(1))
+    assert torch.equal(a, stretch_draw(500, 0.69, np.random.default_rng(1)))
+    assert torch.allclose(a.prod(dim=1), torch.ones(500))
+    aspect = (a[:, 1] / a[:, 0]).log()
+    assert aspect.abs().max() <= 0.69 + 1e-5 and aspect.min() < -0.6 and aspect.max() > 0.6
+    b = stretch_draw(500, 0.69, np.random.default_rng(1), keep="longest")
+    assert torch.allclose((b[:, 1] / b[:, 0]).log(), aspect, atol=1e-5)  # the same aspects
+    assert torch.equal(b.max(dim=1).values, torch.ones(500)) and b.min() >= 0.5

@@ -292,3 +292,10 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
                       "--fit", tmp_path / "nosuch.toml", "--device", "cpu", "--no-pictures")
     assert code == 2 and "nosuch.toml" in text and "Traceback" not in text
     assert not (tmp_path / "bad").exists()
+    # the run's own fit given by name is the run's own: its threshold is saved
+    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "own",
+                      "--fit", "smoke", "--device", "cpu", "--no-pictures")
+    own = json.loads((tmp_path / "own" / "report.json").read_text())
+    assert code == 0 and own["fit_source"] == "the run's config" and "left as it was" not in text
+    saved = json.loads((smoke_run / "threshold.json").read_text())
+    assert saved["report"] == str((tmp_path / "own").resolve())

@@ -84,6 +84,21 @@ def test_resume_reproduces_the_losses_exactly(mug_dataset, tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_aspect_jitter_trains_on_stretched_views_and_resumes_exactly(mug_dataset, tmp_path):
+    path, off = tmp_path / "aspect.toml", tmp_path / "off.toml"
+    path.write_text('base = "smoke"\n[data]\naspect_jitter = 0.5\n')
+    off.write_text('base = "smoke"\n[data]\naspect_jitter = 0.0\n')
+    full = train(mug_dataset, tmp_path / "full", path, progress=False)
+    plain = train(mug_dataset, tmp_path / "plain", off, progress=False)
+    assert full["status"] == plain["status"] == "finished"
+    a, p = _metrics(tmp_path / "full"), _metrics(tmp_path / "plain")
+    assert a[0]["loss"] != p[0]["loss"]                  # the views were stretched
+    train(mug_dataset, tmp_path / "part", path, progress=False, stop_after=4)
+    train(mug_dataset, tmp_path / "part", path, progress=False, resume=True)
+    b = _metrics(tmp_path / "part")
+    assert [x["loss"] for x in a] == [x["loss"] for x in b]  # drawn from (seed, step)
+
+
 def test_resume_can_extend_the_run(mug_dataset, tmp_path):
     run = tmp_path / "run"
     train(mug_dataset, run, "smoke", progress=False, steps=4)
