@@ -58,8 +58,8 @@ test: install
 
 # The main job at small scale: 300 procedural mugs, their mean shape, the cpu
 # config trained for 1500 steps (600 pose-first), the evaluation; prints the tables and where
-# the pictures are (10 min 32 s and, the VM slower, 14 min 35 s measured on a fresh clone
-# with its .venv built, 2 cores: docs/RESULTS.md).
+# the pictures are (9 min 51 s to 14 min 35 s measured on fresh clones with their .venv
+# built, 2 cores, as fast as the VM was; 14 min 18 s with the aspect jitter: docs/RESULTS.md).
 demo: install
 	$(BIN)/s3d-reproduce --out $(DEMO_OUT) --categories mug --methods selfsup --config cpu \
 		--limit $(DEMO_MODELS) --steps $(DEMO_STEPS) --workers $(WORKERS) --device $(DEVICE)
