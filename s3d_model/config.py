@@ -224,8 +224,8 @@ class DataConfig(_Config):
     aspect_jitter: float = setting(0.0, 0.0, 1.0)
     """Largest |log aspect| of the stretch each training image and its mask
     get at every step (:func:`s3d_model.data.stretch_images`, about the
-    principal point, the area kept, K stretched with them so the silhouette
-    loss stays exact): the network sees objects taller, wider and squatter
+    principal point, ``aspect_keep`` saying what is kept, K stretched with
+    them so the silhouette loss stays exact): the network sees objects taller, wider and squatter
     than the catalogue makes yet is asked for their true shape and pose, so
     its pose does not hang on the catalogue's proportions.  0 = images as
     rendered; 0.69 = aspects from 1/2 to 2."""

@@ -317,6 +317,11 @@ FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts", "f
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
+def fit_settings(model_cfg) -> dict:
+    """The test-time fit's settings of a :class:`ModelConfig`, by FIT_KEYS."""
+    return {k: getattr(model_cfg, k) for k in FIT_KEYS}
+
+
 def _pose_select_keys(value, option):
     return {"pose_select": value}
 
@@ -329,7 +334,7 @@ def _fit_keys(value, option):
         model = load_config(value).model
     except ConfigError as e:
         raise EvalError(f"{option} {value}: {e}") from None
-    return {k: getattr(model, k) for k in FIT_KEYS}
+    return fit_settings(model)
 
 
 def override_test_time(model, record, run_dir, pose_select=None, fit=None):
@@ -360,9 +365,9 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
     run's (None: the run's own for both)."""
     dev = device_of(device)
     ckpt, record, model = open_run(run_dir, dev)
-    own_fit = {k: getattr(model.cfg, k) for k in FIT_KEYS}
+    own_fit = fit_settings(model.cfg)
     override_test_time(model, record, run_dir, pose_select, fit)
-    if fit is not None and {k: getattr(model.cfg, k) for k in FIT_KEYS} == own_fit:
+    if fit is not None and fit_settings(model.cfg) == own_fit:
         fit = None  # the run's own fit under another name: its threshold goes with the run
     try:
         info = dataset_info(dataset_for_run(data_dir, record.category), require_meanshape=False)
@@ -479,7 +484,7 @@ def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
         th = float(threshold)
     first = _first_views(P)
     cfg = sub.model.cfg
-    return {**{k: getattr(cfg, k) for k in FIT_KEYS}, "fit_source": source,
+    return {**fit_settings(cfg), "fit_source": source,
             "iou_network": float(np.mean(E.voxel_iou(P["occupancy_network"], gt, th))),
             "iou_network_threshold": float(th),
             "spread_iou_network": E.shape_spread(P["occupancy_network"][first] > th)}
