@@ -12,7 +12,8 @@ mesh library):
 - reading: :func:`iter_views`, :func:`iter_samples`, :func:`read_manifest`,
   :class:`DatasetError`;
 - geometry: :func:`camera_center`, :func:`look_at`, :func:`rotation_from_angles`,
-  :func:`extrinsics`, :func:`intrinsics`, :func:`normalize` (the object frame);
+  :func:`extrinsics`, :func:`intrinsics`, :func:`normalize` (the object frame),
+  :func:`stretch_factors` (``[augment] stretch``);
 - rendering: :class:`Renderer`, :func:`choose_backend`, :class:`RenderError`;
 - sources: :func:`list_models`, :class:`MeshRef`, :class:`SourceError`,
   :class:`MeshError`, the procedural catalogue (:func:`generate`,
@@ -33,6 +34,7 @@ _EXPORTS = {
     "DatasetError": "shards",
     "camera_center": "cameras", "look_at": "cameras", "rotation_from_angles": "cameras",
     "extrinsics": "cameras", "intrinsics": "cameras", "normalize": "frame",
+    "stretch_factors": "frame",
     "Renderer": "render", "choose_backend": "render", "RenderError": "render",
     "list_models": "sources", "MeshRef": "sources", "SourceError": "sources",
     "MeshError": "meshes",

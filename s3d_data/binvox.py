@@ -224,7 +224,8 @@ def agreement_for(spec, info, scale, translation, voxels):
 
     info: the loader's info dict (``info["binvox"]`` is the file, relative to
     the source root, that :func:`s3d_data.meshes.load` found beside a
-    ShapeNet model; ``info["frame"]["rotation"]`` its frame rotation);
+    ShapeNet model; ``info["frame"]["rotation"]`` its frame rotation,
+    ``info["stretch"]`` the (3,) stretch of ``[augment]`` where there is one);
     scale, translation: from :func:`s3d_data.frame.normalize`.
     Returns :func:`compare`'s dict plus ``file``, or {"file", "error"} for
     an unreadable file.
@@ -238,6 +239,9 @@ def agreement_for(spec, info, scale, translation, voxels):
         bv = read(path)
     except (OSError, BinvoxError) as e:
         return {"file": rel, "error": str(e)}
+    if "stretch" in info:  # [augment] stretch, applied after the frame rotation
+        rotation = np.diag(info["stretch"]) @ (np.eye(3) if rotation is None
+                                               else np.asarray(rotation, float))
     out = compare(bv, model_to_object(rotation, scale, translation), voxels)
     out["file"] = rel
     return out

@@ -7,6 +7,25 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from .cameras import stable_hash
+
+
+def stretch_factors(seed: int, model_id: str, max_log: float) -> np.ndarray:
+    """Per-axis stretch of one model: (3,) float64 factors exp(u), u uniform
+    in [-max_log, max_log], drawn from (seed, model id) alone, so every
+    worker, re-run and subset draws the same; ones where max_log is 0."""
+    if max_log <= 0:
+        return np.ones(3)
+    rng = np.random.default_rng([int(seed), stable_hash("stretch:" + model_id)])
+    return np.exp(rng.uniform(-max_log, max_log, 3))
+
+
+def stretch(mesh: trimesh.Trimesh, factors) -> trimesh.Trimesh:
+    """A copy of ``mesh`` scaled by ``factors`` (3,) along x, y, z about the origin."""
+    out = mesh.copy()
+    out.apply_transform(np.diag([*np.asarray(factors, float), 1.0]))
+    return out
+
 
 def normalize(mesh: trimesh.Trimesh):
     """Centre the bounding box at the origin and scale its longest side to 1.

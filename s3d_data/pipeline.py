@@ -14,7 +14,7 @@ import numpy as np
 
 from . import agreement as agree
 from . import binvox, cameras, meshes, shards, sources
-from .frame import normalize
+from .frame import normalize, stretch, stretch_factors
 from .render import Renderer
 from .specs import RenderSpec
 from .voxelize import voxelize
@@ -121,6 +121,10 @@ def render_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> 
         mesh, info = meshes.load(ref, spec)
         res.repair, res.warnings = info.get("repair"), list(info.get("warnings", []))
         res.frame = info.get("frame")
+        if spec.augment.stretch > 0:
+            factors = stretch_factors(spec.seed, ref.model_id, spec.augment.stretch)
+            mesh = stretch(mesh, factors)
+            info["stretch"] = [float(x) for x in factors]
         out.mesh, out.scale, out.translation = normalize(mesh)
     except (meshes.MeshError, ValueError, IndexError) as e:
         _record_failure(res, e, ref.path)
@@ -188,7 +192,9 @@ def finish_model(model: RenderedModel) -> ModelResult:
         "model_id": ref.model_id, "category": ref.category, "split": res.split,
         **model.info,
         "normalization": {"scale": float(scale), "translation": [float(x) for x in translation],
-                          "note": "x_object = scale * x_source + translation"},
+                          "note": ("x_object = scale * (stretch * x_source) + translation"
+                                   if "stretch" in model.info else
+                                   "x_object = scale * x_source + translation")},
         "n_views": len(Rs), "image_size": img.size, "voxel_resolution": spec.voxels.resolution,
         "agreement": {"iou": res.iou, "coverage": res.coverage, "flagged": res.flagged},
     }

@@ -213,6 +213,11 @@ def _egl_destroy_only(platform):
     return delete_context
 
 
+# GPU memory the per-view framebuffers of one batch may hold (RGBA8 and
+# 24-bit depth, 8 bytes a sample): 512 views of 256 x 256.
+_TARGET_BYTES = 256 * 2**20
+
+
 class Renderer:
     """One offscreen GL context that renders views of meshes.
 
@@ -232,9 +237,30 @@ class Renderer:
             raise RenderError(f"could not start a {self.backend} GL context: {e}. "
                               f"Check {GL_PACKAGES} and run `s3d-data doctor`.") from None
         _LIVE[self.backend] += 1
+        self._targets = []  # per-view framebuffers (_view_targets)
         self._gl._renderer._program_cache = _scene_shaders()
         from OpenGL import GL  # bound by _pyrender above, after the backend was chosen
         self.gl_renderer = GL.glGetString(GL.GL_RENDERER).decode()
+
+    def _view_targets(self, n, side):
+        """n framebuffers of side x side pixels, RGBA8 colour and 24-bit depth
+        (pyrender's formats, single-sample), made once and kept; the GL
+        context must be current."""
+        from OpenGL import GL
+        while len(self._targets) < n:
+            color, depth = GL.glGenRenderbuffers(2)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, color)
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_RGBA, side, side)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, depth)
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_DEPTH_COMPONENT24, side, side)
+            fb = GL.glGenFramebuffers(1)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fb)
+            GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0,
+                                         GL.GL_RENDERBUFFER, color)
+            GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT,
+                                         GL.GL_RENDERBUFFER, depth)
+            self._targets.append(fb)
+        return self._targets[:n]
 
     def close(self):
         gl = getattr(self, "_gl", None)
@@ -346,23 +372,36 @@ class Renderer:
                     program.set_uniform(f"directional_lights[{k}].intensity", intensity)
             GL.glClearColor(*scene.bg_color)
             GL.glEnable(GL.GL_MULTISAMPLE)
-            for i, (R, t) in enumerate(zip(Rs, ts)):
-                pose = opengl_pose(R, t)
-                V = np.linalg.inv(pose)
-                GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
-                for primitive, program in zip(node.mesh.primitives, programs):
-                    program._bind()
-                    program.set_uniform("V", V)
-                    program.set_uniform("P", P)
-                    program.set_uniform("cam_pos", pose[:3, 3])
-                    for k, light in enumerate(light_poses(pose, light_frame)):
-                        program.set_uniform(f"directional_lights[{k}].direction", -light[:3, 2])
-                    gl._bind_and_draw_primitive(primitive=primitive, pose=model,
-                                                program=program, flags=flags)
-                    gl._reset_active_textures()
-                GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, gl._main_fb_ms)
-                GL.glReadPixels(0, 0, side, side, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, colors[i])
-                GL.glReadPixels(0, 0, side, side, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT, window[i])
+            # Each view into a framebuffer of its own, a batch read back
+            # together: llvmpipe rasterises view i while view i + 1 is set
+            # up, instead of stopping for two readbacks per view.  Each is
+            # drawn at the origin as before, so the samples are the same.
+            batch = max(1, min(len(Rs), _TARGET_BYTES // (8 * side * side)))
+            targets = self._view_targets(batch, side)
+            for first in range(0, len(Rs), batch):
+                views = range(first, min(first + batch, len(Rs)))
+                for i in views:
+                    pose = opengl_pose(Rs[i], ts[i])
+                    V = np.linalg.inv(pose)
+                    GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, targets[i - first])
+                    GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+                    for primitive, program in zip(node.mesh.primitives, programs):
+                        program._bind()
+                        program.set_uniform("V", V)
+                        program.set_uniform("P", P)
+                        program.set_uniform("cam_pos", pose[:3, 3])
+                        for k, light in enumerate(light_poses(pose, light_frame)):
+                            program.set_uniform(f"directional_lights[{k}].direction",
+                                                -light[:3, 2])
+                        gl._bind_and_draw_primitive(primitive=primitive, pose=model,
+                                                    program=program, flags=flags)
+                        gl._reset_active_textures()
+                for i in views:
+                    GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, targets[i - first])
+                    GL.glReadPixels(0, 0, side, side, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE,
+                                    colors[i])
+                    GL.glReadPixels(0, 0, side, side, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT,
+                                    window[i])
             GL.glUseProgram(0)
         finally:
             platform.make_uncurrent()

@@ -179,6 +179,19 @@ class AgreementSpec(_Spec):
 
 
 @dataclass(frozen=True)
+class AugmentSpec(_Spec):
+    """Changes made to every model before it is normalised, drawn per model."""
+
+    stretch: float = setting(0.0, 0.0, 2.0)
+    """Largest |log| of a per-axis stretch: each model's x, y and z are scaled
+    by exp(u), u uniform in [-stretch, stretch] per axis, drawn from (seed,
+    model id) (:func:`s3d_data.frame.stretch_factors`), before the model is
+    normalised to a longest side of 1, so a dataset holds proportions its
+    source does not make.  0: off (every model as its source makes it).  The
+    factors go into each sample's ``meta.json`` (``stretch``)."""
+
+
+@dataclass(frozen=True)
 class RenderSpec(_Spec):
     """Everything that determines a rendered dataset."""
 
@@ -195,6 +208,7 @@ class RenderSpec(_Spec):
     splits: SplitSpec = table(SplitSpec)
     shards: ShardSpec = table(ShardSpec)
     agreement: AgreementSpec = table(AgreementSpec)
+    augment: AugmentSpec = table(AugmentSpec)
 
     def check(self) -> None:
         s = self.splits

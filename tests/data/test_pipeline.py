@@ -239,3 +239,30 @@ def test_osmesa_backend_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr
     m = shards.read_manifest(tmp_path / "mug")
     assert m["backend"] == "osmesa" and m["agreement"]["median_coverage"] >= 0.97
+
+
+def test_augment_stretch_changes_proportions_as_drawn(dataset, tmp_path):
+    from s3d_data.frame import stretch_factors
+    spec = small_spec(tmp_path, count=8)
+    spec.write_text(spec.read_text() + "\n[augment]\nstretch = 0.69\n")
+    s3d_data("render", spec, "--out", tmp_path / "st", "--quiet", check=0)
+    plain = {s["model_id"]: s for s in shards.iter_samples(dataset[0])}
+    stretched = list(shards.iter_samples(tmp_path / "st" / "mug"))
+    assert len(stretched) == len(plain) == 8
+    assert shards.read_manifest(tmp_path / "st" / "mug")["spec"]["augment"]["stretch"] == 0.69
+    ratios = []
+    for s in stretched:
+        f = stretch_factors(0, s["model_id"], 0.69)
+        np.testing.assert_allclose(s["meta"]["stretch"], f)
+        assert np.all((f >= np.exp(-0.69)) & (f <= np.exp(0.69)))
+        # The occupied box's proportions follow the factors (to a voxel or two).
+        def extent(v):
+            return np.array([np.ptp(np.nonzero(v.any(axis=tuple({0, 1, 2} - {a})))[0]) + 1
+                             for a in range(3)], float)
+        a, b = extent(plain[s["model_id"]]["voxels"]), extent(s["voxels"])
+        np.testing.assert_allclose(b / b.max(), f * a / (f * a).max(), atol=0.1)
+        ratios.append(b / a)
+    # Not the identity: the draws move the proportions.
+    assert np.ptp(np.log(np.stack(ratios)), axis=1).max() > 0.3
+    assert stretch_factors(0, "x", 0.0).tolist() == [1.0, 1.0, 1.0]
+    assert stretch_factors(1, "x", 0.5).tolist() != stretch_factors(0, "x", 0.5).tolist()

@@ -104,6 +104,24 @@ def test_render_images_equal_downsampled_buffers(renderer, mug):
         np.testing.assert_array_equal(e, g)
 
 
+def test_views_in_batches_equal_views_one_by_one(renderer, mug, monkeypatch):
+    # Views drawn into framebuffers of their own and read back in batches
+    # (any size) are the views drawn and read back one at a time.
+    from s3d_data import render
+    K = cameras.intrinsics(64, 52.0)
+    Rs, ts = zip(*(cameras.extrinsics(15.0 * v, 3.0 * v, 2.0) for v in range(7)))
+    Rs, ts = np.stack(Rs), np.stack(ts)
+    one_by_one = [renderer.render_images(mug, K, Rs[v:v + 1], ts[v:v + 1], zfar=3.0)
+                  for v in range(7)]
+    view_bytes = 8 * (64 * 4) ** 2
+    for batch in (1, 3, 7):
+        monkeypatch.setattr(render, "_TARGET_BYTES", batch * view_bytes)
+        got = renderer.render_images(mug, K, Rs, ts, zfar=3.0)
+        for k in range(3):
+            np.testing.assert_array_equal(got[k], np.concatenate([o[k] for o in one_by_one]))
+    assert got[1].sum() > 0 and len(renderer._targets) >= 7
+
+
 def test_lights_fixed_to_the_object_tell_the_front_from_the_back(renderer):
     # A cube: every view from az and az + 180 at the same elevation shows the
     # same silhouette; lit by the camera they also look alike, lit from the
