@@ -246,7 +246,7 @@ class Renderer:
         """n framebuffers of side x side pixels, RGBA8 colour and 24-bit depth
         (pyrender's formats, single-sample), made once and kept; the GL
         context must be current."""
-        from OpenGL import GL
+        from OpenGL import GL  # bound by _pyrender, after the backend was chosen
         while len(self._targets) < n:
             color, depth = GL.glGenRenderbuffers(2)
             GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, color)
