@@ -29,7 +29,7 @@ import time
 import s3d_data
 from s3d_data import procedural
 from s3d_data.frame import normalize
-from s3d_data.pipeline import view_cameras
+from s3d_data.pipeline import render_options, view_cameras
 from s3d_data.render import Renderer
 from s3d_data.specs import load_spec
 
@@ -48,11 +48,7 @@ def main(argv=None):
               for i in range(args.models)]
     cams = [view_cameras(spec, mid) for mid in ids]
     renderer = Renderer(spec.image.size, spec.image.supersample, args.backend)
-    light = spec.lighting
-    kw = dict(background=spec.image.background, ambient=light.ambient,
-              key_intensity=light.key_intensity, fill_intensity=light.fill_intensity,
-              znear=spec.camera.znear, zfar=spec.camera.distance + 1.0,
-              light_frame=light.frame)
+    kw = render_options(spec)
     renderer.render_images(meshes[0], *cams[0][2:], **kw)  # compile the shaders
     times, digest = [], None
     for _ in range(args.repeats):

@@ -42,6 +42,15 @@ def view_cameras(spec: RenderSpec, model_id: str):
     return azs, els, K, np.stack(Rs), np.stack(ts)
 
 
+def render_options(spec: RenderSpec) -> dict:
+    """The keyword arguments of :meth:`Renderer.render_images` that a spec
+    fixes: background, lights and clip planes."""
+    c, img, light = spec.camera, spec.image, spec.lighting
+    return dict(background=img.background, ambient=light.ambient,
+                key_intensity=light.key_intensity, fill_intensity=light.fill_intensity,
+                znear=c.znear, zfar=c.distance + 1.0, light_frame=light.frame)
+
+
 @dataclass
 class Sample:
     """One model (or photograph) made into a shard sample, or rejected."""
@@ -134,7 +143,7 @@ def render_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> 
     res.times["load"] = time.perf_counter() - t - res.times["repair"]
     out.info = info
 
-    c, img, light = spec.camera, spec.image, spec.lighting
+    c = spec.camera
     reach = float(np.sqrt((out.mesh.vertices ** 2).sum(1).max()))
     seen = cameras.view_radius(c.distance, c.fov_deg)
     if reach > seen:
@@ -146,10 +155,7 @@ def render_model(ref: sources.MeshRef, spec: RenderSpec, renderer: Renderer) -> 
         return out
     t = time.perf_counter()
     out.cameras = azs, els, K, Rs, ts = view_cameras(spec, ref.model_id)
-    rgb, mask, depth = renderer.render_images(
-        out.mesh, K, Rs, ts, background=img.background, ambient=light.ambient,
-        key_intensity=light.key_intensity, fill_intensity=light.fill_intensity,
-        znear=c.znear, zfar=c.distance + 1.0, light_frame=light.frame)
+    rgb, mask, depth = renderer.render_images(out.mesh, K, Rs, ts, **render_options(spec))
     # Check what is stored: the 8-bit mask.
     out.images = rgb, (np.rint(mask * 255) / 255).astype(np.float32), depth
     res.times["render"] = time.perf_counter() - t
