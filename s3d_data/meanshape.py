@@ -103,6 +103,36 @@ def shape_basis(grids, meanshape, k: int) -> np.ndarray:
     return B.reshape(-1, n, n, n).astype(np.float32)
 
 
+def width_coupling(grids) -> float | None:
+    """How far a category's depth follows its width, measured on its voxels.
+
+    grids: (M, N, N, N) bool (the train split's voxels), indexed [x, y, z]
+    (CONVENTIONS: y up, front -z).  For each non-empty grid the extents of
+    its occupied box along x and along z, in cells; the coupling is the
+    correlation over the grids of log(x extent) with log(z extent), in
+    [-1, 1]: near 1 where a wider instance is also a deeper one (a mug's
+    round body, a chair's seat), low or negative where width and depth are
+    drawn apart (an airplane's span and length).  None where it cannot be
+    measured: fewer than 3 non-empty grids, or an extent that never varies.
+    """
+    g = np.asarray(grids, dtype=bool)
+    if g.ndim != 4:
+        raise ValueError(f"width_coupling: grids are {g.shape}, not (M, N, N, N)")
+    logs = []
+    for grid in g:
+        along_x, along_z = grid.any(axis=(1, 2)), grid.any(axis=(0, 1))
+        if not along_x.any():
+            continue
+        extent = [np.flatnonzero(a)[[0, -1]] @ [-1, 1] + 1 for a in (along_x, along_z)]
+        logs.append(np.log(extent))
+    if len(logs) < 3:
+        return None
+    L = np.array(logs, dtype=np.float64)
+    if (L.std(0) < 1e-9).any():
+        return None
+    return round(float(np.corrcoef(L[:, 0], L[:, 1])[0, 1]), 4)
+
+
 def occupancy_surface(grid, level=0.5):
     """Marching-cubes surface of an occupancy grid in the object frame.
 

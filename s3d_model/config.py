@@ -162,12 +162,22 @@ class ModelConfig(_Config):
     and a stretch lets the fit follow a taller, thinner or squatter object
     than any there further.  0 = V is not stretched."""
     fit_scale_prior: float = setting(0.0, 0.0, 1e6)
-    """Weight of mean(log(s)^2) in the test-time fit with ``fit_scale_lr``:
-    it keeps the stretch near 1 where the silhouette does not ask for one."""
-    fit_scale_axes: str = setting("xyz", choices=("xyz", "width"))
+    """Weight of mean(log(s)^2) in the test-time fit with ``fit_scale_lr``
+    and three free scales (``fit_scale_axes`` ``xyz``): it keeps the stretch
+    near 1 where the silhouette does not ask for one, above all along the
+    view, which one silhouette does not see."""
+    fit_scale_prior_width: float = setting(0.0, 0.0, 1e6)
+    """The same weight where x and z are tied (``fit_scale_axes`` ``width``,
+    or ``auto`` resolved to it): the depth then follows the width the
+    silhouette shows, so a weaker prior lets the stretch go as far as the
+    mask asks (a glass-like mug's 0.4 of the mean mug's width)."""
+    fit_scale_axes: str = setting("xyz", choices=("xyz", "width", "auto"))
     """The stretch of ``fit_scale_lr``: ``xyz``, a scale per axis; ``width``,
     one scale for x and z and one for y (height), so that the depth one
-    silhouette cannot see stretches as its width does."""
+    silhouette cannot see stretches as its width does; ``auto``, ``width``
+    where the run's category has its depth follow its width (the run
+    record's ``width_coupling``, measured on the train split's voxels, at
+    least :data:`s3d_model.fitting.WIDTH_COUPLING_MIN`), else ``xyz``."""
     mirror: bool = setting(False)
     """V is made symmetric about the category's mirror plane, V = (V + M V)/2
     (the plane x = 0 or z = 0 measured on the train split's voxels and
@@ -400,7 +410,8 @@ PRESETS: dict[str, dict] = {
         "model": {"width": 0.0625, "decoder_fc": 1024, "pose_hypotheses": 4,
                   "residual_bound": 0.0, "basis_size": 4, "free_residual": False,
                   "fit_steps": 3, "fit_starts": 2, "fit_pose_lr": 0.5,
-                  "fit_per_area": True, "fit_scale_lr": 0.02, "fit_scale_prior": 0.1},
+                  "fit_per_area": True, "fit_scale_lr": 0.02, "fit_scale_prior": 0.1,
+                  "fit_scale_prior_width": 0.1, "fit_scale_axes": "auto"},
         "data": {"batch_size": 4, "silhouette_size": 16, "depth_samples": 16,
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
                  "val_views_per_instance": 1, "val_models": 4, "aspect_jitter": 0.69},
@@ -422,9 +433,12 @@ PRESETS: dict[str, dict] = {
                   # "The test-time fit", "The fit per unit of mask area")
                   "fit_steps": 100, "fit_prior": 0.05, "fit_per_area": True, "fit_lr": 0.05,
                   "fit_starts": 3, "fit_pose_lr": 0.5,
-                  # and stretched along x, y, z, so it can follow proportions the
-                  # basis does not span ("The fit's stretch")
-                  "fit_scale_lr": 0.02, "fit_scale_prior": 1.0},
+                  # and stretched, so it can follow proportions the basis does not
+                  # span ("The fit's stretch"): x and z tied where the category's
+                  # depth follows its width, with a weaker prior ("The fit's axes
+                  # per category")
+                  "fit_scale_lr": 0.02, "fit_scale_prior": 1.0,
+                  "fit_scale_prior_width": 0.1, "fit_scale_axes": "auto"},
         "data": {"batch_size": 32, "silhouette_size": 32, "depth_samples": 32,
                  "hypothesis_size": 32, "hypothesis_depth_samples": 16,
                  "val_views_per_instance": 2, "val_models": 64,

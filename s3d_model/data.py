@@ -325,6 +325,24 @@ def _view_numbers(fields):
     return sorted(out)
 
 
+def load_voxels(info: DatasetInfo, split) -> np.ndarray | None:
+    """(M, N, N, N) bool: the voxels of every model of ``split``, by model id,
+    indexed [x, y, z] (no view is decoded); None for a dataset with masks only.
+    Raises :class:`DataError` as :func:`load_views`."""
+    out = []
+    with contextlib.ExitStack() as stack:
+        index = _split_index(info, split, stack)
+        if not index:
+            raise DataError(f"{info.path}: the {split} split is empty")
+        for mid in sorted(index):
+            tar, fields = index[mid]
+            if "voxels.npy" not in fields:
+                return None
+            out.append(np.array(_decode(f"{mid} voxels.npy", shards.decode_npy,
+                                        _read(tar, fields["voxels.npy"])), dtype=bool))
+    return np.stack(out)
+
+
 def load_views(info: DatasetInfo, split, views_per_instance=1, seed=0, max_models=0,
                progress=None) -> ViewSet:
     """The chosen views of ``split`` (``train``/``val``/``test``) in memory.

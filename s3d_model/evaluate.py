@@ -313,7 +313,7 @@ class Subject:
 
 
 FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts", "fit_pose_lr",
-            "fit_scale_lr", "fit_scale_prior", "fit_scale_axes")
+            "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -485,6 +485,8 @@ def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
     first = _first_views(P)
     cfg = sub.model.cfg
     return {**fit_settings(cfg), "fit_source": source,
+            "fit_scale_axes_used": sub.model.fit_scale_axes,
+            "width_coupling": sub.model.width_coupling,
             "iou_network": float(np.mean(E.voxel_iou(P["occupancy_network"], gt, th))),
             "iou_network_threshold": float(th),
             "spread_iou_network": E.shape_spread(P["occupancy_network"][first] > th)}
@@ -932,10 +934,17 @@ def details_markdown(r):
         pose += f", from the {r['fit_starts']} best hypotheses" if r.get("fit_starts", 1) > 1 \
             else ""
         if r.get("fit_scale_lr"):
-            axes = ("along each axis" if r.get("fit_scale_axes", "xyz") == "xyz" else
+            used = r.get("fit_scale_axes_used", r.get("fit_scale_axes", "xyz"))
+            axes = ("along each axis" if used == "xyz" else
                     "in width (x and z together) and height")
+            if r.get("fit_scale_axes") == "auto":
+                wc = r.get("width_coupling")
+                axes += (f" (auto: the category's width coupling "
+                         f"{'unmeasured' if wc is None else format(wc, '.2f')})")
+            prior = r.get("fit_scale_prior_width" if used == "width" else "fit_scale_prior",
+                          r["fit_scale_prior"])
             pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
-                     f"{r['fit_scale_prior']:g} on the log scales)")
+                     f"{prior:g} on the log scales)")
         L.append(f"- Test-time fit to each input's mask from the network's answer "
                  f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
                  f"{r['fit_prior']:g}{' per unit of mask area' if r.get('fit_per_area') else ''}"

@@ -56,6 +56,25 @@ def stretch(V, log_scale):
                          align_corners=False)[:, 0]
 
 
+WIDTH_COUPLING_MIN = 0.5
+"""``[model] fit_scale_axes = "auto"`` ties x and z where the training
+category's width coupling (:func:`s3d_data.meanshape.width_coupling` of its
+train split, the run record's ``width_coupling``) reaches this: mugs 0.87,
+chairs 0.78, airplanes -0.38 on the 600-model catalogue (docs/TRAINING.md)."""
+
+
+def scale_axes(setting: str, coupling: float | None) -> str:
+    """The stretch the test-time fit makes, ``"xyz"`` or ``"width"``, for
+    ``[model] fit_scale_axes`` = ``setting`` and a run whose category's
+    width coupling is ``coupling`` (None: not measured, e.g. a dataset with
+    masks only): ``"auto"`` is ``"width"`` where the coupling reaches
+    :data:`WIDTH_COUPLING_MIN` (depth follows width in that category, so
+    the depth one silhouette cannot see should too), else ``"xyz"``."""
+    if setting != "auto":
+        return setting
+    return "width" if coupling is not None and coupling >= WIDTH_COUPLING_MIN else "xyz"
+
+
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
                 steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None,
                 per_area=False, scale_lr=0.0, scale_prior=0.0, scale_axes="xyz"):

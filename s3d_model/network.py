@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .fitting import fit_from_starts, stretch
+from .fitting import fit_from_starts, scale_axes, stretch
 from .projection import (at_silhouette_size, camera_translation, project_silhouette,
                          rotation_from_cos_sin)
 
@@ -242,11 +242,13 @@ class S3DNet(nn.Module):
     (lo, hi) degrees maps the elevation logit; ``image_size`` is the input
     side; ``basis`` (K, N, N, N) the shape basis of ``[model] basis_size``;
     ``mirror_plane`` (``"x"``, ``"z"``) the category's plane for ``[model]
-    mirror``.  The mean shape, basis and range are buffers, not saved with
+    mirror``; ``width_coupling`` how far its depth follows its width
+    (:func:`s3d_data.meanshape.width_coupling`, or None), which ``[model]
+    fit_scale_axes = "auto"`` reads.  The mean shape, basis and range are buffers, not saved with
     the weights: the run record (:mod:`s3d_model.run`) holds them."""
 
     def __init__(self, cfg: ModelConfig, meanshape, elevation_range, image_size, basis=None,
-                 mirror_plane=None):
+                 mirror_plane=None, width_coupling=None):
         super().__init__()
         meanshape = torch.as_tensor(meanshape, dtype=torch.float32)
         n = decoder_resolution(cfg)
@@ -265,6 +267,7 @@ class S3DNet(nn.Module):
         self.cfg = cfg
         self.image_size = int(image_size)
         self.mirror_axis = MIRROR_AXES[mirror_plane] + 1 if cfg.mirror else None
+        self.width_coupling = None if width_coupling is None else float(width_coupling)
         self.register_buffer("meanshape", meanshape.clone(), persistent=False)
         self.register_buffer("basis", basis.reshape(k, n ** 3).clone(), persistent=False)
         self.register_buffer("elevation_range", torch.tensor([float(elevation_range[0]),
@@ -435,8 +438,8 @@ class S3DNet(nn.Module):
             c, fitted, _, log_s = fit_from_starts(
                 self.compose, self.basis, coeff, starts, mask, K, distance, size, depth_samples,
                 cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
-                base, cfg.fit_per_area, cfg.fit_scale_lr, cfg.fit_scale_prior,
-                cfg.fit_scale_axes)
+                base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior,
+                self.fit_scale_axes)
             out.network_voxels, out.network_pose = V, out.pose()
             out.residual = self._plus_basis(base, c)
             out.voxels = self.compose(out.residual).float()
@@ -468,6 +471,18 @@ class S3DNet(nn.Module):
         ar = torch.arange(B, device=take.device)[:, None]
         return {k: torch.cat([starts[k], hyp[k][ar, take]], 1) for k in starts}
 
+    @property
+    def fit_scale_axes(self) -> str:
+        """The stretch of the test-time fit, ``"xyz"`` or ``"width"``: ``[model]
+        fit_scale_axes`` with ``auto`` resolved by the category's width coupling."""
+        return scale_axes(self.cfg.fit_scale_axes, self.width_coupling)
+
+    @property
+    def fit_scale_prior(self) -> float:
+        """The weight of the stretch's prior for :attr:`fit_scale_axes`."""
+        return (self.cfg.fit_scale_prior_width if self.fit_scale_axes == "width"
+                else self.cfg.fit_scale_prior)
+
     def forward(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None):
         """:meth:`infer` as a dict: ``voxels`` (B, N, N, N), ``residual`` and
         the chosen pose (``cos``, ``sin``, ``azimuth``, ``elevation`` degrees, ``R``)."""
@@ -476,12 +491,13 @@ class S3DNet(nn.Module):
 
 
 def build_model(cfg: ModelConfig, meanshape, elevation_range, image_size, basis=None,
-                mirror_plane=None) -> S3DNet:
+                mirror_plane=None, width_coupling=None) -> S3DNet:
     """The network of ``cfg`` (a :class:`ModelConfig`, or a TrainConfig whose
     ``model`` is used) around ``meanshape`` (N, N, N) (and ``basis``,
-    ``mirror_plane``: :class:`S3DNet`)."""
+    ``mirror_plane``, ``width_coupling``: :class:`S3DNet`)."""
     cfg = getattr(cfg, "model", cfg)
-    return S3DNet(cfg, meanshape, elevation_range, image_size, basis, mirror_plane)
+    return S3DNet(cfg, meanshape, elevation_range, image_size, basis, mirror_plane,
+                  width_coupling)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -27,7 +27,8 @@ Output directory::
                   t, K, the hypotheses, threshold, units, fit_steps (the
                   steps of the shape's fit to the mask; 0 without a mask),
                   fit_stretch (the fit's stretch of the shape along x, y,
-                  z, ``[model] fit_scale_lr``; null without one)
+                  z, ``[model] fit_scale_lr``; null without one) and
+                  fit_stretch_axes (``xyz``, or ``width``: x and z tied)
     preview.png   input | network input | surface from the predicted view, +90, +180 deg
 
 The camera (K from the field of view, the distance), the mean shape and
@@ -411,7 +412,9 @@ def run_network(predictor: Predictor, net_rgb, net_mask=None):
                         "fit_steps": (model.cfg.fit_steps
                                             if out.network_voxels is not None else 0),
                         "fit_stretch": (None if out.fitted_scale is None else
-                                        [float(v) for v in out.fitted_scale[i]])})
+                                        [float(v) for v in out.fitted_scale[i]]),
+                        "fit_stretch_axes": (None if out.fitted_scale is None else
+                                             model.fit_scale_axes)})
     return results
 
 
@@ -488,6 +491,7 @@ def prediction_of(result, predictor: Predictor, info, size_m=None, n_points=DEFA
         "threshold": th, "threshold_source": predictor.threshold_source,
         "fit_steps": result.get("fit_steps", 0),
         "fit_stretch": result.get("fit_stretch"),
+        "fit_stretch_axes": result.get("fit_stretch_axes"),
         "units": "m" if size_m else "normalised (longest side 1)",
         "size_m": float(size_m) if size_m else None,
         "n_vertices": int(len(verts)), "n_faces": int(len(faces)), "n_points": int(len(pts)),

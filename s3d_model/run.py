@@ -42,9 +42,12 @@ CONFIG = "config.toml"
 METRICS = "metrics.jsonl"
 SUMMARY = "summary.json"
 THRESHOLD = "threshold.json"
-CHECKPOINT_FORMAT = "s3d-train-checkpoint/3"
-"""/3: the run record also holds the shape basis and the mirror plane;
+CHECKPOINT_FORMAT = "s3d-train-checkpoint/4"
+"""/4: the run record also holds the category's width coupling; /3: the
+shape basis and the mirror plane (read still: the coupling is measured on
+the training dataset where it is still there, :func:`load_checkpoint`);
 /2: the checkpoint carries the run record (``run``); /1 had loose ``meta``."""
+FORMAT_BEFORE_COUPLING = "s3d-train-checkpoint/3"
 
 
 class RunError(ValueError):
@@ -103,6 +106,11 @@ class RunRecord:
     mirror_plane: str | None
     """``"x"``, ``"z"`` or None: the category's mirror plane (the training
     dataset's manifest), which ``[model] mirror`` imposes on V."""
+    width_coupling: float | None
+    """How far the category's depth follows its width, in [-1, 1]
+    (:func:`s3d_data.meanshape.width_coupling` of the training dataset's
+    train split), which ``[model] fit_scale_axes = "auto"`` reads; None
+    where it was not measured (a dataset with masks only)."""
     category: str
     dataset: str
     """The training dataset's folder, as it was when the run started."""
@@ -115,8 +123,8 @@ class RunRecord:
     threshold: float | None = None
     """The voxel threshold s3d-eval chose on val (RUN_DIR/threshold.json), or None."""
 
-    KEYS = ("camera", "config", "meanshape", "basis", "mirror_plane", "category", "dataset",
-            "manifest_sha256", "init", "versions")
+    KEYS = ("camera", "config", "meanshape", "basis", "mirror_plane", "width_coupling",
+            "category", "dataset", "manifest_sha256", "init", "versions")
 
     @property
     def silhouette_size(self) -> int:
@@ -133,7 +141,8 @@ class RunRecord:
         return {"camera": self.camera.to_dict(), "config": self.config.to_dict(),
                 "meanshape": torch.from_numpy(np.ascontiguousarray(self.meanshape)),
                 "basis": torch.from_numpy(np.ascontiguousarray(self.basis)),
-                "mirror_plane": self.mirror_plane, "category": self.category, "dataset": self.dataset,
+                "mirror_plane": self.mirror_plane, "width_coupling": self.width_coupling,
+                "category": self.category, "dataset": self.dataset,
                 "manifest_sha256": self.manifest_sha256, "init": self.init,
                 "versions": dict(self.versions)}
 
@@ -163,8 +172,15 @@ class RunRecord:
         if plane not in (None, "x", "z") or (config.model.mirror and plane is None):
             raise RunError(f"{origin}: the run record's mirror_plane {plane!r} is not x, z or "
                            "None (and [model] mirror needs one)")
-        return cls(camera, config, ms, basis, plane, str(data["category"]), str(data["dataset"]),
-                   str(data["manifest_sha256"]), data["init"], dict(data["versions"]))
+        coupling = data["width_coupling"]
+        if coupling is not None and not (isinstance(coupling, (int, float))
+                                         and -1.0 <= coupling <= 1.0):
+            raise RunError(f"{origin}: the run record's width_coupling {coupling!r} is not a "
+                           "number in [-1, 1] or None")
+        return cls(camera, config, ms, basis, plane,
+                   None if coupling is None else float(coupling), str(data["category"]),
+                   str(data["dataset"]), str(data["manifest_sha256"]), data["init"],
+                   dict(data["versions"]))
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:
@@ -182,12 +198,33 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     if not isinstance(ckpt, dict) or not str(ckpt.get("format", "")).startswith(
             "s3d-train-checkpoint/"):
         raise RunError(f"{path}: not an s3d-train checkpoint")
-    if ckpt["format"] != CHECKPOINT_FORMAT:
+    if ckpt["format"] == FORMAT_BEFORE_COUPLING and isinstance(ckpt.get("run"), dict):
+        ckpt["run"] = {**ckpt["run"], "width_coupling": _coupling_of_dataset(ckpt["run"])}
+    elif ckpt["format"] != CHECKPOINT_FORMAT:
         raise RunError(f"{path}: a checkpoint of format {ckpt['format']}, without the run record "
                        f"('run': camera, mean shape, config) that {CHECKPOINT_FORMAT} carries; "
                        "train the run again with this version of s3d")
     ckpt["run"] = RunRecord.from_dict(ckpt.get("run"), str(path))
     return ckpt
+
+
+def _coupling_of_dataset(run: dict) -> float | None:
+    """The width coupling of a /3 run record's training dataset, measured as
+    training measures it now, where that dataset is still at its recorded
+    path with the same manifest (sha256); else None (``auto`` then stretches
+    along x, y, z as before)."""
+    # only for /3 records: meanshape imports trimesh and the renderer
+    from s3d_data.meanshape import width_coupling
+
+    from .data import DataError, dataset_info, load_voxels
+    try:
+        info = dataset_info(run.get("dataset", ""), require_meanshape=False)
+        if info.manifest_sha256 != run.get("manifest_sha256"):
+            return None
+        voxels = load_voxels(info, "train")
+    except (DataError, OSError, ValueError):
+        return None
+    return None if voxels is None else width_coupling(voxels)
 
 
 def read_threshold(run_dir) -> float | None:
@@ -217,7 +254,7 @@ def model_from_record(record: RunRecord, weights: dict, device="cpu") -> S3DNet:
     """The network of a run record with ``weights`` (a state dict), in eval mode."""
     c = record.camera
     model = build_model(record.config.model, record.meanshape, c.elevation_range, c.image_size,
-                        record.basis, record.mirror_plane)
+                        record.basis, record.mirror_plane, record.width_coupling)
     model.load_state_dict(weights)
     return model.to(device).eval()
 

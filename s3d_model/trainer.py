@@ -61,7 +61,7 @@ from tqdm import tqdm
 
 from s3d_data.files import DeviceError, atomic_file, atomic_write_text, package_versions
 from s3d_data.files import resolve_device
-from s3d_data.meanshape import shape_basis
+from s3d_data.meanshape import shape_basis, width_coupling
 
 from . import metrics as M
 from .config import TrainConfig, load_config
@@ -169,6 +169,10 @@ class RunData:
     """(K, N, N, N) float32 shape basis (``[model] basis_size``; K = 0 without)."""
     mirror_plane: str | None
     """The category's mirror plane (``[model] mirror``)."""
+    width_coupling: float | None
+    """How far the category's depth follows its width (``[model]
+    fit_scale_axes = "auto"``): of the train split's voxels, or the
+    checkpoint's that the run continues; None without voxels."""
 
 
 def _camera_and_shape(info: DatasetInfo, source):
@@ -247,7 +251,11 @@ def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:
         raise TrainError(f'{info.path}: [data] pose = "true" needs a dataset with cameras; '
                          "this one has masks only")
     basis, plane = _basis_and_plane(info, cfg, train_set, meanshape, source)
-    return RunData(info, train_set, val_set, meanshape, camera, basis, plane)
+    if source is not None:
+        coupling = source["run"].width_coupling
+    else:
+        coupling = width_coupling(train_set.voxels.numpy()) if train_set.has_voxels else None
+    return RunData(info, train_set, val_set, meanshape, camera, basis, plane, coupling)
 
 
 def _basis_and_plane(info: DatasetInfo, cfg: TrainConfig, train_set: ViewSet, meanshape, source):
@@ -373,7 +381,7 @@ class Training:
         self.rank, self.world = rank, world
         self.model = build_model(cfg.model, record.meanshape, record.camera.elevation_range,
                                  record.camera.image_size, record.basis,
-                                 record.mirror_plane).to(device)
+                                 record.mirror_plane, record.width_coupling).to(device)
         if init_ckpt is not None:
             self.model.load_state_dict(init_ckpt["model"])
         self.opt, self.sched = make_optimiser(self.model, cfg)
@@ -598,6 +606,7 @@ def train(data_dir, out_dir, config=None, *, steps=None, resume=False, device="c
     data = load_data(data_dir, cfg, ckpt, init_ckpt)
     record = RunRecord(camera=data.camera, config=cfg, meanshape=data.meanshape,
                        basis=data.basis, mirror_plane=data.mirror_plane,
+                       width_coupling=data.width_coupling,
                        category=data.info.category, dataset=str(data.info.path.resolve()),
                        manifest_sha256=data.info.manifest_sha256,
                        init=str(init) if init is not None else None,

@@ -6,8 +6,9 @@ SETTING is ``steps:prior:lr:pose_lr[:starts[:area[:scale_lr:scale_prior[:axes]]]
 (the ``[model]`` keys ``fit_steps``, ``fit_prior``, ``fit_lr``,
 ``fit_pose_lr`` (0 holds the pose), ``fit_starts`` (default 1),
 ``fit_per_area`` (``area``: true; ``image``, the default: false),
-``fit_scale_lr`` and ``fit_scale_prior`` (default 0: no stretch),
-``fit_scale_axes`` (``xyz``, the default, or ``width``)).  Every setting fits the same val and
+``fit_scale_lr`` and ``fit_scale_prior`` (default 0: no stretch; the
+prior of whichever axes the fit stretches, so ``fit_scale_prior_width`` too),
+``fit_scale_axes`` (``xyz``, the default, ``width`` or ``auto``)).  Every setting fits the same val and
 test views (two per instance, seed 0, as ``s3d-eval``) through the one
 inference path (``S3DNet.infer``, as ``s3d-eval --fit``) and prints the
 val IoU (the one to choose by; each setting's threshold chosen on val),
@@ -44,10 +45,11 @@ def parse(setting):
                 "fit_per_area": len(f) > 5 and f[5] == "area",
                 "fit_scale_lr": float(f[6]) if len(f) > 6 else 0.0,
                 "fit_scale_prior": float(f[7]) if len(f) > 6 else 0.0,
+                "fit_scale_prior_width": float(f[7]) if len(f) > 6 else 0.0,
                 "fit_scale_axes": f[8] if len(f) > 8 else "xyz"}
     except ValueError:
         raise ValueError(f"setting {setting!r}: expected steps:prior:lr:pose_lr"
-                         "[:starts[:area|image[:scale_lr:scale_prior[:xyz|width]]]]") from None
+                         "[:starts[:area|image[:scale_lr:scale_prior[:xyz|width|auto]]]]") from None
     try:  # ranges and choices from the config's own fields, one place for them
         ModelConfig().replace(**keys)
     except ConfigError as e:

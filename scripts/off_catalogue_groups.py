@@ -11,12 +11,17 @@ height / width of the occupied box (y extent over the larger of the x and
 z extents, in cells) of the predictions (at the report's threshold) and of
 the true shapes, the spread of both (mean pairwise IoU, one view per
 model), pose Med-Err / Acc pi/6 and, where the fit stretched V
-(``[model] fit_scale_lr``), the median stretch along x, y, z.
+(``[model] fit_scale_lr``), the median stretch along x, y, z.  Where the
+report's run is still there (report.json's ``run.dir``), also the height /
+width of the run's mean shape at the same threshold and how far the
+predictions went from it towards the truth: log(predicted / mean) over
+log(true / mean), 0 for the mean shape's proportions, 1 for the true ones.
 docs/TRAINING.md ("Generalisation", "The fit's stretch") quotes it.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import zipfile
 from collections import defaultdict
@@ -28,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from s3d_model import metrics as E  # noqa: E402
 from s3d_model.data import DataError, dataset_info, load_views  # noqa: E402
+from s3d_model.run import RunError, load_checkpoint  # noqa: E402
 
 
 def height_over_width(grid) -> float:
@@ -50,12 +56,22 @@ def group_of(model_id: str) -> str:
     return parts[2]
 
 
-def group_rows(P, true_voxels) -> list[dict]:
+def followed(pred, true, mean) -> float:
+    """How far a proportion ``pred`` went from the mean shape's ``mean``
+    towards the ``true`` one, in log terms: 0 at the mean, 1 at the truth;
+    nan where the truth is the mean's."""
+    span = np.log(true / mean)
+    return float(np.log(pred / mean) / span) if abs(span) > 1e-9 else float("nan")
+
+
+def group_rows(P, true_voxels, meanshape=None) -> list[dict]:
     """Per group, the numbers of the table.  P: predictions.npz's arrays
     (``model_id``, ``occupancy`` (M, N, N, N), ``iou``, ``pose_err_deg``
     (M,), ``threshold``, optionally ``scale`` (M, 3)); true_voxels: {model
-    id: (N, N, N) bool}.  Groups in the order they first appear."""
+    id: (N, N, N) bool}; meanshape: (N, N, N) float in [0, 1], the run's,
+    or None.  Groups in the order they first appear."""
     th = float(P["threshold"])
+    hw_mean = None if meanshape is None else height_over_width(np.asarray(meanshape) > th)
     groups = defaultdict(list)
     for i, m in enumerate(P["model_id"]):
         groups[group_of(m)].append(i)
@@ -73,10 +89,25 @@ def group_rows(P, true_voxels) -> list[dict]:
                "hw_true": float(np.nanmedian([height_over_width(t) for t in gt])),
                "spread_pred": E.shape_spread(pred[first]), "spread_true": E.shape_spread(gt[first]),
                "pose_median_deg": pose["median_deg"], "pose_acc_pi6": pose["acc_pi6"]}
+        if hw_mean is not None:
+            row["hw_mean"] = hw_mean
+            row["followed"] = followed(row["hw_pred"], row["hw_true"], hw_mean)
         if "scale" in P:
             row["stretch"] = [float(v) for v in np.median(np.asarray(P["scale"])[ix], 0)]
         rows.append(row)
     return rows
+
+
+def run_meanshape(report_dir: Path):
+    """(N, N, N) the mean shape of the run a report was made with (its
+    report.json's ``run.dir``), or None where that run cannot be read."""
+    try:
+        run = json.loads((report_dir / "report.json").read_text())["run"]["dir"]
+        return load_checkpoint(run)["run"].meanshape
+    except (OSError, ValueError, KeyError, TypeError, RunError) as e:
+        print(f"off_catalogue_groups: {report_dir}: no run's mean shape ({e}); its "
+              "proportions are left out", file=sys.stderr)
+        return None
 
 
 def read_predictions(path) -> dict:
@@ -95,12 +126,17 @@ def read_predictions(path) -> dict:
 
 def markdown(rows) -> list[str]:
     stretch = any("stretch" in r for r in rows)
-    head = ("| group | views | IoU | height/width: predicted | true | spread: predicted | true | "
-            "pose Med-Err / Acc π/6 |" + (" stretch x / y / z |" if stretch else ""))
+    mean = all("hw_mean" in r for r in rows)
+    head = ("| group | views | IoU | height/width: predicted | true |"
+            + (" mean shape | of the way |" if mean else "")
+            + " spread: predicted | true | pose Med-Err / Acc π/6 |"
+            + (" stretch x / y / z |" if stretch else ""))
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         line = (f"| {r['group']} | {r['views']} | {r['iou']:.3f} | {r['hw_pred']:.2f} | "
-                f"{r['hw_true']:.2f} | {r['spread_pred']:.3f} | {r['spread_true']:.3f} | "
+                f"{r['hw_true']:.2f} |"
+                + (f" {r['hw_mean']:.2f} | {r['followed']:.2f} |" if mean else "")
+                + f" {r['spread_pred']:.3f} | {r['spread_true']:.3f} | "
                 f"{r['pose_median_deg']:.1f}° / {r['pose_acc_pi6']:.2f} |")
         if stretch:
             line += " " + " / ".join(f"{v:.2f}" for v in r.get("stretch", [])) + " |"
@@ -132,7 +168,7 @@ def main(argv=None) -> int:
             if missing:
                 raise ValueError(f"{len(missing)} models not in {data}'s train split "
                                  f"(first {missing[0]}): another dataset's report?")
-            rows = group_rows(P, true)
+            rows = group_rows(P, true, run_meanshape(Path(d)))
         except ValueError as e:
             print(f"off_catalogue_groups: {path}: {e}", file=sys.stderr)
             return 2

@@ -76,6 +76,12 @@ def test_off_catalogue_groups_reads_proportions_per_group():
     assert rows["tall"]["views"] == 2 and rows["tall"]["pose_acc_pi6"] == 0.5
     assert rows["squat"]["stretch"] == [1.0, 1.0, 1.0]
     assert len(groups.markdown(list(rows.values()))) == 4
+    # beside the mean shape (as tall as wide): the tall one went the wrong way, the squat all of it
+    cube = _box((4, 4, 4), (12, 12, 12)).astype(np.float32)
+    rows = {r["group"]: r for r in groups.group_rows(P, true, cube)}
+    assert rows["tall"]["hw_mean"] == 1.0 and rows["tall"]["followed"] == -1.0
+    assert rows["squat"]["followed"] == 1.0
+    assert "of the way" in groups.markdown(list(rows.values()))[0]
     assert np.isnan(groups.height_over_width(np.zeros((4, 4, 4), bool)))
 
 

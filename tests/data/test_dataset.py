@@ -156,6 +156,29 @@ def test_mirror_symmetry_finds_the_plane_of_a_mean_shape():
     assert mirror_symmetry(lopsided)["plane"] is None
 
 
+def test_width_coupling_says_whether_depth_follows_width():
+    from s3d_data.meanshape import width_coupling
+    rng = np.random.default_rng(0)
+    n = 32
+
+    def boxes(widths, depths, height=20):
+        g = np.zeros((len(widths), n, n, n), bool)
+        for i, (w, d) in enumerate(zip(widths, depths)):
+            g[i, (n - w) // 2:(n - w) // 2 + w, :height, (n - d) // 2:(n - d) // 2 + d] = True
+        return g
+
+    w = rng.integers(8, 30, 40)
+    round_ones = boxes(w, w)                                   # a mug's body: depth = width
+    assert width_coupling(round_ones) == 1.0
+    drawn_apart = boxes(w, rng.integers(8, 30, 40))            # span and length drawn apart
+    assert abs(width_coupling(drawn_apart)) < 0.4
+    assert width_coupling(boxes(w, 38 - w)) < -0.9             # a longest side held at 1
+    empty = np.zeros((1, n, n, n), bool)
+    assert width_coupling(np.concatenate([round_ones[:3], empty])) == 1.0   # empty grids skipped
+    assert width_coupling(round_ones[:2]) is None              # too few to measure
+    assert width_coupling(boxes(w, np.full(40, 12))) is None   # a depth that never varies
+
+
 def test_shape_basis_modes_have_unit_variance_coefficients():
     from s3d_data.meanshape import mean_shape, shape_basis
     rng = np.random.default_rng(0)

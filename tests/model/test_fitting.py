@@ -68,3 +68,11 @@ def test_the_fit_stretches_a_shape_the_basis_cannot_bend_to_the_mask():
     _, _, tied, log_w = fit_to_mask(*args, per_area=True, scale_lr=0.05, scale_axes="width")
     assert float(log_w[0, 0]) == float(log_w[0, 2]) and float(tied) < 0.25 * float(held)
     assert float(torch.exp(log_w)[0, 1]) > 1.3
+
+
+def test_auto_stretch_axes_follow_the_categorys_width_coupling():
+    from s3d_model.fitting import WIDTH_COUPLING_MIN, scale_axes
+    assert scale_axes("auto", WIDTH_COUPLING_MIN) == "width"
+    assert scale_axes("auto", WIDTH_COUPLING_MIN - 0.01) == "xyz"
+    assert scale_axes("auto", None) == "xyz"          # not measured: nothing tied
+    assert scale_axes("xyz", 0.9) == "xyz" and scale_axes("width", -0.5) == "width"

@@ -309,6 +309,25 @@ def test_the_fits_prior_holds_the_shape_towards_the_mean():
     assert c_held < 0.8 * c_free
 
 
+@pytest.mark.parametrize("coupling, tied", [(0.87, True), (-0.38, False), (None, False)])
+def test_auto_ties_the_fits_width_where_the_categorys_depth_follows_it(coupling, tied):
+    ms = _cylinder(0.25, 0.3)
+    cfg = ModelConfig(width=0.125, basis_size=2, free_residual=False, fit_steps=30,
+                      fit_lr=0.05, fit_scale_lr=0.05, fit_scale_axes="auto",
+                      fit_scale_prior=1.0, fit_scale_prior_width=0.1)
+    basis = np.stack([_cylinder(0.35, 0.3) - ms, _cylinder(0.25, 0.42) - ms])
+    model = network.build_model(cfg, ms, (0.0, 40.0), 64, basis=basis, width_coupling=coupling)
+    _posed(model, [30.0, 30.0], [20.0, 20.0])
+    assert model.fit_scale_axes == ("width" if tied else "xyz")
+    assert model.fit_scale_prior == (0.1 if tied else 1.0)   # tied, the depth follows the width
+    thin = np.zeros_like(ms)
+    thin[12:20, 4:28, 8:24] = 1.0  # narrower in x than in z: a free stretch makes them differ
+    mask, K = _mask_of(thin, 30.0, 20.0)
+    s = model.infer(_images(2), mask, K, 2.0, 32, 32).fitted_scale
+    assert (torch.equal(s[:, 0], s[:, 2]) if tied else
+            not torch.allclose(s[:, 0], s[:, 2], atol=1e-3))
+
+
 def test_the_test_time_fit_refines_the_pose_within_the_elevation_range():
     from s3d_model import metrics as M
     from s3d_model.projection import rotation_from_angles

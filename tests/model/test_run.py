@@ -16,10 +16,12 @@ from click.testing import CliRunner
 from PIL import Image
 
 from s3d_data import shards
+from s3d_data.meanshape import width_coupling
 from s3d_model.cli import predict_main
 from s3d_model.evaluate import evaluate
 from s3d_model.predict import predict
-from s3d_model.run import THRESHOLD, RunError, load_checkpoint
+from s3d_model.data import dataset_info, load_voxels
+from s3d_model.run import FORMAT_BEFORE_COUPLING, THRESHOLD, RunError, load_checkpoint
 from s3d_model.trainer import train
 
 REPO = Path(__file__).resolve().parents[2]
@@ -116,3 +118,27 @@ def test_a_checkpoint_without_part_of_its_record_is_refused_by_name(mug_dataset,
                                                    str(tmp_path / "out"), "--device", "cpu"])
         assert result.exit_code == 2 and name.strip("'") in result.output, result.output
         assert "Traceback" not in result.output
+
+
+def test_a_run_records_its_categorys_width_coupling_and_older_records_are_measured(
+        mug_dataset, tmp_path):
+    data = tmp_path / "data" / "mug"
+    shutil.copytree(mug_dataset, data)
+    run = tmp_path / "run"
+    train(data, run, "smoke", progress=False, device="cpu", steps=1, log=lambda m: None)
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    want = width_coupling(load_voxels(dataset_info(data), "train"))
+    assert want is not None and ckpt["run"]["width_coupling"] == want
+    assert load_checkpoint(run)["run"].width_coupling == want
+    # a record of before the coupling: measured on its training dataset while that is there
+    old = {**ckpt, "format": FORMAT_BEFORE_COUPLING,
+           "run": {k: v for k, v in ckpt["run"].items() if k != "width_coupling"}}
+    (tmp_path / "old").mkdir()
+    torch.save(old, tmp_path / "old" / "checkpoint.pt")
+    assert load_checkpoint(tmp_path / "old")["run"].width_coupling == want
+    shutil.rmtree(tmp_path / "data")
+    assert load_checkpoint(tmp_path / "old")["run"].width_coupling is None
+    bad = {**ckpt, "run": {**ckpt["run"], "width_coupling": 2.0}}
+    torch.save(bad, tmp_path / "old" / "checkpoint.pt")
+    with pytest.raises(RunError, match="width_coupling"):
+        load_checkpoint(tmp_path / "old")
