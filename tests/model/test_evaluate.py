@@ -9,6 +9,8 @@ from click.testing import CliRunner
 
 from s3d_model import metrics as E
 from s3d_model.cli import eval_main
+from s3d_model.fitting import scale_axes
+from s3d_model.run import CHECKPOINT, load_checkpoint
 
 REPORT_KEYS = {"iou", "iou_threshold", "meanshape_iou", "pose_median_deg", "pose_acc_pi6",
                "hausdorff", "n_instances", "n_views", "config", "dataset_sha256"}
@@ -276,6 +278,12 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     assert rep["fit_source"] == f"--fit {fit}"
     assert 0.0 <= rep["iou_network"] <= 1.0 and 0.0 <= rep["spread_iou_network"] <= 1.0
     assert "Test-time fit to each input's mask" in (tmp_path / "fit" / "report.md").read_text()
+    # smoke's "auto" axes, resolved by the run's own width coupling, said in both reports
+    coupling = load_checkpoint(smoke_run / CHECKPOINT)["run"].width_coupling
+    assert rep["fit_scale_axes"] == "auto" and rep["width_coupling"] == coupling
+    assert rep["fit_scale_axes_used"] == scale_axes("auto", coupling)
+    assert f"auto: the category's width coupling {coupling:.2f}" in \
+        (tmp_path / "fit" / "report.md").read_text()
     # not the run's own fit, so s3d-predict's threshold is left alone
     after = (smoke_run / "threshold.json").read_text() \
         if (smoke_run / "threshold.json").is_file() else None

@@ -10,7 +10,9 @@ from click.testing import CliRunner
 from PIL import Image
 
 from s3d_model.cli import predict_main
+from s3d_model.fitting import scale_axes
 from s3d_model.predict import PredictError, prepare_input
+from s3d_model.run import CHECKPOINT, load_checkpoint
 
 FILES = {"voxels.npy", "mesh.obj", "mesh.ply", "points.ply", "pose.json", "preview.png"}
 
@@ -156,13 +158,16 @@ def test_batch_mode_over_a_folder(smoke_run, views, tmp_path):
 
 def test_the_fit_to_the_mask_is_the_runs_own_unless_told(smoke_run, views, tmp_path):
     img, mask = _photo(views[0], tmp_path)
-    steps, stretch = {}, {}
+    steps, stretch, axes = {}, {}, {}
     for name, extra in (("own", []), ("none", ["--fit", "none"])):
         code, text = _cli(smoke_run, img, "--mask", mask, "--out", tmp_path / name,
                           "--device", "cpu", "--no-preview", *extra)
         assert code == 0, text
         pose = json.loads((tmp_path / name / "pose.json").read_text())
         steps[name], stretch[name] = pose["fit_steps"], pose["fit_stretch"]
+        axes[name] = pose["fit_stretch_axes"]
+    coupling = load_checkpoint(smoke_run / CHECKPOINT)["run"].width_coupling
+    assert axes == {"own": scale_axes("auto", coupling), "none": None}
     assert steps == {"own": 3, "none": 0}     # the smoke preset fits 3 steps
     assert len(stretch["own"]) == 3 and stretch["own"] != [1.0, 1.0, 1.0]  # and stretches
     assert stretch["none"] is None
