@@ -103,6 +103,14 @@ def shape_basis(grids, meanshape, k: int) -> np.ndarray:
     return B.reshape(-1, n, n, n).astype(np.float32)
 
 
+def occupied_extent(grid) -> np.ndarray | None:
+    """(3,) int: the size in cells along x, y, z of the box around the
+    occupied cells of ``grid`` (N, N, N) bool, indexed [x, y, z]; None where
+    nothing is occupied."""
+    occ = np.argwhere(grid)
+    return None if len(occ) == 0 else occ.max(0) - occ.min(0) + 1
+
+
 def width_coupling(grids) -> float | None:
     """How far a category's depth follows its width, measured on its voxels.
 
@@ -118,13 +126,8 @@ def width_coupling(grids) -> float | None:
     g = np.asarray(grids, dtype=bool)
     if g.ndim != 4:
         raise ValueError(f"width_coupling: grids are {g.shape}, not (M, N, N, N)")
-    logs = []
-    for grid in g:
-        along_x, along_z = grid.any(axis=(1, 2)), grid.any(axis=(0, 1))
-        if not along_x.any():
-            continue
-        extent = [np.flatnonzero(a)[[0, -1]] @ [-1, 1] + 1 for a in (along_x, along_z)]
-        logs.append(np.log(extent))
+    extents = [e for e in map(occupied_extent, g) if e is not None]
+    logs = [np.log(e[[0, 2]]) for e in extents]
     if len(logs) < 3:
         return None
     L = np.array(logs, dtype=np.float64)

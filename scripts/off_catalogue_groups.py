@@ -31,6 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from s3d_data.meanshape import occupied_extent  # noqa: E402
 from s3d_model import metrics as E  # noqa: E402
 from s3d_model.data import DataError, dataset_info, load_views  # noqa: E402
 from s3d_model.run import RunError, load_checkpoint  # noqa: E402
@@ -39,11 +40,8 @@ from s3d_model.run import RunError, load_checkpoint  # noqa: E402
 def height_over_width(grid) -> float:
     """y extent over the larger of the x and z extents of the occupied cells
     of ``grid`` (N, N, N) bool, indexed [x, y, z]; nan when it is empty."""
-    occ = np.argwhere(grid)
-    if len(occ) == 0:
-        return float("nan")
-    ext = occ.max(0) - occ.min(0) + 1
-    return float(ext[1] / max(ext[0], ext[2]))
+    ext = occupied_extent(grid)
+    return float("nan") if ext is None else float(ext[1] / max(ext[0], ext[2]))
 
 
 def group_of(model_id: str) -> str:
