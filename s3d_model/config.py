@@ -151,6 +151,18 @@ class ModelConfig(_Config):
     a wrong choice (a front/back flip) can be taken back where the fitted
     shape explains the mask better from another hypothesis.  Costs this many
     fits.  1 = the chosen pose only."""
+    fit_azimuth_starts: int = setting(0, 0, 24, kind=int)
+    """Further starts of the test-time fit beside ``fit_starts``: this many
+    azimuths spread evenly around the circle from the chosen pose's (its
+    elevation), so an object whose pose the network cannot read (proportions
+    the catalogue has none like) is fitted from every side; the lowest
+    objective wins as among the other starts.  Costs this many more fits.
+    0 = none."""
+    fit_screen_steps: int = setting(0, 0, 1000, kind=int)
+    """With ``fit_azimuth_starts``: every start is first fitted this many
+    steps, and only the ``fit_starts`` with the lowest objective then are
+    fitted in full (``fit_steps``), so the azimuth starts cost this many
+    steps each instead of a whole fit.  0 = every start fitted in full."""
     fit_pose_lr: float = setting(0.0, 0.0, 45.0)
     """Adam's step size for the azimuth and elevation in the test-time fit,
     degrees: the chosen pose is refined with the shape (the elevation kept
@@ -409,8 +421,8 @@ PRESETS: dict[str, dict] = {
         "checkpoint_every": 3, "lr_decoder": 1e-3, "residual_l2": 0.0, "basis_prior": 1e-3,
         "model": {"width": 0.0625, "decoder_fc": 1024, "pose_hypotheses": 4,
                   "residual_bound": 0.0, "basis_size": 4, "free_residual": False,
-                  "fit_steps": 3, "fit_starts": 2, "fit_pose_lr": 0.5,
-                  "fit_per_area": True, "fit_scale_lr": 0.02, "fit_scale_prior": 0.1,
+                  "fit_steps": 3, "fit_starts": 2, "fit_azimuth_starts": 3,
+                  "fit_screen_steps": 1, "fit_pose_lr": 0.5, "fit_per_area": True, "fit_scale_lr": 0.02, "fit_scale_prior": 0.1,
                   "fit_scale_prior_width": 0.1, "fit_scale_axes": "auto"},
         "data": {"batch_size": 4, "silhouette_size": 16, "depth_samples": 16,
                  "hypothesis_size": 8, "hypothesis_depth_samples": 8,
@@ -433,6 +445,11 @@ PRESETS: dict[str, dict] = {
                   # "The test-time fit", "The fit per unit of mask area")
                   "fit_steps": 100, "fit_prior": 0.05, "fit_per_area": True, "fit_lr": 0.05,
                   "fit_starts": 3, "fit_pose_lr": 0.5,
+                  # and from 7 more azimuths around the circle, each screened by a
+                  # 20-step fit, so a pose the network cannot read is found
+                  # (docs/TRAINING.md, "Pose no image can tell, and fits from
+                  # around the circle")
+                  "fit_azimuth_starts": 7, "fit_screen_steps": 20,
                   # and stretched, so it can follow proportions the basis does not
                   # span ("The fit's stretch"): x and z tied where the category's
                   # depth follows its width, with a weaker prior ("The fit's axes

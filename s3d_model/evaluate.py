@@ -312,7 +312,8 @@ class Subject:
     None as rendered."""
 
 
-FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts", "fit_pose_lr",
+FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts",
+            "fit_azimuth_starts", "fit_screen_steps", "fit_pose_lr",
             "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
@@ -557,6 +558,33 @@ def _symmetry_numbers(sub: Subject, P) -> dict:
             "mirror_plane": plane}
 
 
+def _silhouette_numbers(sub: Subject, P) -> dict:
+    """The silhouette-aware pose error: per test view the smallest geodesic
+    error over the poses, rotated about the up axis, whose silhouette of the
+    true object is the view's own (:func:`s3d_model.metrics.silhouette_equivalent_angles`:
+    what one silhouette cannot resolve); and the share of views that have
+    such a pose besides the true one.  Not for views cropped as photos,
+    whose assumed K the true object does not project through."""
+    if sub.crop_camera == "photo" or not sub.test.has_voxels:
+        return {"pose_sil_median_deg": None, "pose_sil_acc_pi6": None,
+                "pose_sil_ambiguous_views_frac": None}
+    voxels, size = sub.test.voxels.numpy(), sub.test.mask.shape[-1]
+    K, t = sub.test.K.numpy(), sub.test.t.numpy()
+    err, ambiguous = [], []
+    for i, (R, Rg, g) in enumerate(zip(P["R"], P["R_gt"], P["gt_index"])):
+        angles = E.silhouette_equivalent_angles(voxels[int(g)], K[i], Rg, t[i], size)
+        err.append(E.silhouette_rotation_error_deg(R, Rg, angles))
+        ambiguous.append(len(angles) > 1)
+    P["pose_err_sil_deg"] = np.array(err)
+    s = E.pose_summary(P["pose_err_sil_deg"])
+    return {"pose_sil_median_deg": s["median_deg"], "pose_sil_acc_pi6": s["acc_pi6"],
+            "pose_sil_ambiguous_views_frac": float(np.mean(ambiguous)),
+            "pose_sil_definition": f"min over the rotations about +y by a multiple of "
+                                   f"{E.SYMMETRY_STEP_DEG:g} deg after which the true voxels' "
+                                   f"silhouette through the view's camera keeps an IoU >= "
+                                   f"{E.SYMMETRY_MIN_IOU} with the true pose's ({size} px)"}
+
+
 def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
     """Step 4, pose: the geodesic errors of the chosen hypothesis (per view
     into P / PV), of every test-time choice and of the best hypothesis, how
@@ -598,7 +626,7 @@ def pose_numbers(sub: Subject, P, PV, split, val_split) -> dict:
                           "chosen_on": val_split if PV is not None else split},
         "constant_pose_median_deg": const["median_deg"],
         "constant_pose_acc_pi6": const["acc_pi6"],
-        **fit, **_symmetry_numbers(sub, P),
+        **fit, **_symmetry_numbers(sub, P), **_silhouette_numbers(sub, P),
     }, el_range
 
 
@@ -706,8 +734,8 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
 # --------------------------------------------------------------------------- output
 
 _NPZ_KEYS = ("model_id", "view", "occupancy", "azimuth", "elevation", "azimuth_gt",
-             "elevation_gt", "R", "R_gt", "iou", "pose_err_deg", "pose_err_sym_deg", "hausdorff",
-             "scale")
+             "elevation_gt", "R", "R_gt", "iou", "pose_err_deg", "pose_err_sym_deg", "pose_err_sil_deg",
+             "hausdorff", "scale")
 
 
 def save_predictions(path, P, threshold):
@@ -882,6 +910,19 @@ def _pose_table(reports, cols, first):
                        f"(mirror plane: {first[k]['mirror_plane'] or 'none'})" for k, lab in cols)
     lines += ["", f"Views whose object has a symmetry besides the identity: {shares} "
                   f"({first[cols[0][0]]['pose_sym_definition']}).", ""]
+    sil = [r for r in reports if r.get("pose_sil_median_deg") is not None]
+    if sil:
+        lines += [f"### Table 2c: viewpoint, silhouette-aware ({reports[0]['split']} split; the "
+                  "smallest geodesic error over the poses whose silhouette of the true object "
+                  "is the view's own)", "", head, sep]
+        for r in sil:
+            lines.append(pose_row(_method(r), {r["dataset_sha256"]: (r["pose_sil_median_deg"],
+                                                                     r["pose_sil_acc_pi6"])}))
+        shares = ", ".join(f"{lab} {_f(100 * first[k]['pose_sil_ambiguous_views_frac'], 0)} %"
+                           for k, lab in cols
+                           if first[k].get("pose_sil_ambiguous_views_frac") is not None)
+        lines += ["", f"Views with another pose of the same silhouette: {shares} "
+                      f"({sil[0]['pose_sil_definition']}).", ""]
     return lines
 
 
@@ -933,6 +974,11 @@ def details_markdown(r):
                 if r.get("fit_pose_lr") else "the pose held")
         pose += f", from the {r['fit_starts']} best hypotheses" if r.get("fit_starts", 1) > 1 \
             else ""
+        if r.get("fit_azimuth_starts"):
+            pose += f" and {r['fit_azimuth_starts']} azimuths evenly around the circle"
+            if r.get("fit_screen_steps"):
+                pose += (f" (each fitted {r['fit_screen_steps']} steps, the "
+                         f"{r['fit_starts']} best then in full)")
         if r.get("fit_scale_lr"):
             used = r.get("fit_scale_axes_used", r.get("fit_scale_axes", "xyz"))
             axes = ("along each axis" if used == "xyz" else
@@ -966,6 +1012,14 @@ def details_markdown(r):
              f"floor: az {r['constant_pose']['azimuth_deg']:g}°, el "
              f"{r['constant_pose']['elevation_deg']:g}° (chosen on "
              f"{r['constant_pose']['chosen_on']}).")
+    if r.get("pose_sil_median_deg") is not None:
+        L.append(f"- Pose an image cannot resolve: symmetry-aware Med-Err "
+                 f"{_f(r['pose_sym_median_deg'], 1)}° / {_f(r['pose_sym_acc_pi6'], 2)} "
+                 f"({_f(100 * r['pose_symmetric_views_frac'], 0)} % of views with a "
+                 f"symmetry), silhouette-aware {_f(r['pose_sil_median_deg'], 1)}° / "
+                 f"{_f(r['pose_sil_acc_pi6'], 2)} ({_f(100 * r['pose_sil_ambiguous_views_frac'], 0)}"
+                 f" % of views with another pose of the same silhouette: "
+                 f"{r['pose_sil_definition']}).")
     L.append(f"- Surfaces: {r['hausdorff_definition']}; views without a predicted surface "
              f"(left out of the mean): {r['hausdorff_empty']}; sampling floor (two samplings "
              f"of the same true surface): {_f(r['hausdorff_sampling_floor'], 4)}.")

@@ -163,28 +163,43 @@ def _pose(az, el, R):
 def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, size,
                     depth_samples, steps, prior, lr, pose_lr=0.0, elevation_range=None,
                     base=None, per_area=False, scale_lr=0.0, scale_prior=0.0,
-                    scale_axes="xyz"):
+                    scale_axes="xyz", screen_steps=0, keep=0):
     """:func:`fit_to_mask` from S start poses per image, keeping for each
     image the start whose fit ends with the lowest objective.
 
     starts: ``azimuth``, ``elevation`` (B, S) degrees and ``R`` (B, S, 3, 3);
     the other arguments as :func:`fit_to_mask` (per image; they are repeated
-    S times).  Returns (c (B, K), pose (B,), winner (B,) long index into
-    S, log_scale (B, 3)); pose has ``cos``, ``sin``, ``azimuth``,
-    ``elevation`` (B,), ``R`` (B, 3, 3).  With S = 1 this is :func:`fit_to_mask` from that start.
+    S times).  screen_steps, keep: with both > 0 and keep < S, every start
+    is first fitted ``screen_steps`` steps and only the ``keep`` with the
+    lowest objective then (in the order of ``starts`` among equals) are
+    fitted in full from their start poses.  Returns (c (B, K), pose (B,),
+    winner (B,) long index into S, log_scale (B, 3)); pose has ``cos``,
+    ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3).  With S = 1
+    this is :func:`fit_to_mask` from that start.
     """
     B, S = starts["azimuth"].shape
+    args = (prior, lr, pose_lr, elevation_range)
+    rest = (per_area, scale_lr, scale_prior, scale_axes)
 
-    def rep(x):
-        return None if x is None else x.repeat_interleave(S, 0)
+    def run(index, n_steps):
+        """The fits of starts ``index`` (B, s) for ``n_steps``: flat (B * s) results."""
+        s = index.shape[1]
+        ar = torch.arange(B, device=index.device)[:, None]
+        flat = {k: starts[k][ar, index].reshape(B * s, *starts[k].shape[2:])
+                for k in ("azimuth", "elevation", "R")}
 
-    flat = {k: starts[k].reshape(B * S, *starts[k].shape[2:]) for k in ("azimuth", "elevation",
-                                                                       "R")}
-    c, pose, final, log_s = fit_to_mask(compose, basis, rep(coefficients), flat, rep(mask),
-                                        rep(K), distance, size, depth_samples, steps, prior, lr,
-                                        pose_lr, elevation_range, rep(base), per_area, scale_lr,
-                                        scale_prior, scale_axes)
-    winner = final.reshape(B, S).argmin(1)
-    pick = torch.arange(B, device=winner.device) * S + winner
+        def rep(x):
+            return None if x is None else x.repeat_interleave(s, 0)
+        return fit_to_mask(compose, basis, rep(coefficients), flat, rep(mask), rep(K), distance,
+                           size, depth_samples, n_steps, *args, rep(base), *rest)
+
+    index = torch.arange(S, device=starts["azimuth"].device).expand(B, S)
+    if screen_steps > 0 and 0 < keep < S:
+        screened = run(index, screen_steps)[2].reshape(B, S)
+        index = screened.argsort(dim=1, stable=True)[:, :keep].sort(1).values
+    c, pose, final, log_s = run(index, steps)
+    best = final.reshape(B, index.shape[1]).argmin(1)
+    pick = torch.arange(B, device=best.device) * index.shape[1] + best
+    winner = index[torch.arange(B, device=best.device), best]
     return (c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]),
             winner, log_s[pick])

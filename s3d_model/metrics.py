@@ -425,3 +425,47 @@ def symmetric_rotation_error_deg(R_pred, R_gt, symmetries, mirror_plane=None) ->
     equivalent to ``R_gt``; the plain error for an object without symmetries."""
     return float(np.min(rotation_error_deg(np.asarray(R_pred, np.float64)[None],
                                            equivalent_rotations(R_gt, symmetries, mirror_plane))))
+
+
+# --------------------------------------------------------------------------- silhouette-aware pose
+
+def silhouette_equivalent_angles(voxels, K, R, t, image_size, min_iou=SYMMETRY_MIN_IOU,
+                                 step_deg=SYMMETRY_STEP_DEG) -> list:
+    """The rotations about +y that one view's silhouette cannot tell from
+    none: every angle (a multiple of ``step_deg``, degrees) after which the
+    object's silhouette through the camera keeps an IoU of at least
+    ``min_iou`` with its silhouette at the true pose.  Always holds 0.0.
+
+    voxels: (N, N, N) bool, the true grid, indexed [x, y, z]; K (3, 3) for an
+    image of ``image_size`` pixels, R (3, 3), t (3,): the view's true camera
+    (CONVENTIONS).  Silhouettes are :func:`s3d_model.projection.project_silhouette`'s
+    at ``image_size`` px, 2 N samples per ray, above 0.5.  A 3D symmetry
+    (:func:`symmetry_set`) gives the same silhouette from every view; this
+    holds per view, so it also counts what one view hides (a mug's handle
+    behind its body, a handle too thin for the image)."""
+    import torch  # here: the rest of this module runs on numpy alone
+
+    from .projection import project_silhouette
+
+    angles = [k * step_deg for k in range(int(round(360.0 / step_deg)))]
+    Q = torch.tensor(np.stack([rotation_about_up(a) for a in angles]), dtype=torch.float32)
+    n, m = np.shape(voxels)[0], len(angles)
+    v = torch.as_tensor(np.asarray(voxels), dtype=torch.float32)[None].expand(m, n, n, n)
+    Ks = torch.as_tensor(np.asarray(K, np.float32))[None].expand(m, 3, 3)
+    Rs = torch.as_tensor(np.asarray(R, np.float32))[None] @ Q
+    ts = torch.as_tensor(np.asarray(t, np.float32))[None].expand(m, 3)
+    with torch.no_grad():
+        sil = project_silhouette(v, Ks, Rs, ts, int(image_size), 2 * n) > 0.5
+    inter = (sil & sil[:1]).flatten(1).sum(1)
+    union = (sil | sil[:1]).flatten(1).sum(1)
+    keep = (inter >= min_iou * union) & (union > 0)
+    return [0.0] + [a for a, k in zip(angles[1:], keep[1:].tolist()) if k]
+
+
+def silhouette_rotation_error_deg(R_pred, R_gt, angles) -> float:
+    """The silhouette-aware pose error: the smallest geodesic error of
+    ``R_pred`` (3, 3) over ``R_gt Q``, Q the rotations about +y by
+    ``angles`` (:func:`silhouette_equivalent_angles`) -- the poses whose
+    silhouette of the true object is the input's."""
+    Req = np.stack([np.asarray(R_gt, np.float64) @ rotation_about_up(a) for a in angles])
+    return float(np.min(rotation_error_deg(np.asarray(R_pred, np.float64)[None], Req)))

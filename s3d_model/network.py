@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from .config import ModelConfig, scaled
 from .fitting import fit_from_starts, scale_axes, stretch
 from .projection import (at_silhouette_size, camera_translation, project_silhouette,
-                         rotation_from_cos_sin)
+                         rotation_from_angles, rotation_from_cos_sin)
 
 _SLOPE = 0.2
 _EPS = 0.01
@@ -439,7 +439,8 @@ class S3DNet(nn.Module):
                 self.compose, self.basis, coeff, starts, mask, K, distance, size, depth_samples,
                 cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
                 base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior,
-                self.fit_scale_axes)
+                self.fit_scale_axes,
+                cfg.fit_screen_steps if cfg.fit_azimuth_starts else 0, cfg.fit_starts)
             out.network_voxels, out.network_pose = V, out.pose()
             out.residual = self._plus_basis(base, c)
             out.voxels = self.compose(out.residual).float()
@@ -453,14 +454,33 @@ class S3DNet(nn.Module):
         """The test-time fit's start poses (B, S) (``[model] fit_starts``): the
         chosen pose, then the other hypotheses by the re-projection error of
         ``pose_select_shape``'s shape (from ``errors``, the choice's cache,
-        where the choice already made them)."""
+        where the choice already made them), then ``fit_azimuth_starts``
+        azimuths evenly around the circle from the chosen one, at its elevation."""
         first = out.pose()
         hyp = out.hypotheses
         B, m = hyp["azimuth"].shape
         S = min(self.cfg.fit_starts, m + (0 if out.chosen in out.choices else 1))
         starts = {k: first[k][:, None] for k in ("azimuth", "elevation", "R")}
-        if S == 1:
-            return starts
+        if S > 1:
+            starts = self._hypothesis_starts(starts, out, errors, V, mask, K, distance, size,
+                                             depth_samples, S)
+        n = self.cfg.fit_azimuth_starts
+        if n:
+            az = torch.remainder(first["azimuth"][:, None] + 360.0 / (n + 1) * torch.arange(
+                1, n + 1, device=first["azimuth"].device, dtype=first["azimuth"].dtype), 360.0)
+            el = first["elevation"][:, None].expand(B, n)
+            grid = {"azimuth": az, "elevation": el,
+                    "R": rotation_from_angles(az.reshape(-1), el.reshape(-1)).reshape(B, n, 3, 3)
+                    .to(first["R"].dtype)}
+            starts = {k: torch.cat([starts[k], grid[k]], 1) for k in starts}
+        return starts
+
+    def _hypothesis_starts(self, starts, out, errors, V, mask, K, distance, size, depth_samples,
+                           S):
+        """``starts`` (the chosen pose) and the next S - 1 hypotheses by the
+        re-projection error of ``pose_select_shape``'s shape."""
+        hyp = out.hypotheses
+        B, m = hyp["azimuth"].shape
         name = "silhouette" if self.cfg.pose_select_shape == "predicted" else \
             "silhouette_meanshape"
         order = self._reprojection_errors(errors, name, V, hyp, mask, K, distance, size,

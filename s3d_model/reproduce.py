@@ -323,19 +323,23 @@ def _shape_lines(by, cats, order, label, first):
 
 
 def _pose_lines(by, cats, order, label, first):
-    """Table 2 of :func:`results_markdown`, with the symmetry-aware column."""
+    """Table 2 of :func:`results_markdown`, with the symmetry- and
+    silhouette-aware columns."""
     lines = []
     lines.append("### Table 2: viewpoint, median geodesic error (°) ↓ / Acc π/6 ↑ (test "
                  "split): the paper's metric, the symmetry-aware one (smallest error over "
-                 "the rotations and mirror that map the object onto itself), the paper's "
+                 "the rotations and mirror that map the object onto itself), the "
+                 "silhouette-aware one (smallest error over the turns about the up axis "
+                 "that leave the view's silhouette of the object as it is), the paper's "
                  "numbers")
     lines.append("")
-    lines.append("| Method | " + " | ".join(f"{c} ours | {c} symmetry-aware | {c} paper"
+    lines.append("| Method | " + " | ".join(f"{c} ours | {c} symmetry-aware | "
+                                            f"{c} silhouette-aware | {c} paper"
                                             for c in cats) + " |")
-    lines.append("|---" * (3 * len(cats) + 1) + "|")
+    lines.append("|---" * (4 * len(cats) + 1) + "|")
     lines.append("| Constant pose (best on val) | " + " | ".join(
         f"{_fmt(first[c]['constant_pose_median_deg'], 1)} / "
-        f"{_fmt(first[c]['constant_pose_acc_pi6'], 2)} | — | —" for c in cats) + " |")
+        f"{_fmt(first[c]['constant_pose_acc_pi6'], 2)} | — | — | —" for c in cats) + " |")
     for m in order:
         cells = []
         for c in cats:
@@ -345,6 +349,9 @@ def _pose_lines(by, cats, order, label, first):
             cells.append("—" if r is None or r.get("pose_sym_median_deg") is None else
                          f"{_fmt(r['pose_sym_median_deg'], 1)} / "
                          f"{_fmt(r['pose_sym_acc_pi6'], 2)}")
+            cells.append("—" if r is None or r.get("pose_sil_median_deg") is None else
+                         f"{_fmt(r['pose_sil_median_deg'], 1)} / "
+                         f"{_fmt(r['pose_sil_acc_pi6'], 2)}")
             paper = PAPER_POSE.get(c) if m == "selfsup" else None
             cells.append(f"{paper[0]:.1f} / {paper[1]:.2f}" if paper else "—")
         lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
@@ -352,6 +359,11 @@ def _pose_lines(by, cats, order, label, first):
               if first[c].get("pose_symmetric_views_frac") is not None]
     if shares:
         lines += ["", "Test views whose object has a symmetry besides the identity: "
+                  + ", ".join(shares) + "."]
+    shares = [f"{c} {100 * first[c]['pose_sil_ambiguous_views_frac']:.0f} %" for c in cats
+              if first[c].get("pose_sil_ambiguous_views_frac") is not None]
+    if shares:
+        lines += ["", "Test views with another pose of the same silhouette: "
                   + ", ".join(shares) + "."]
     lines.append("")
     return lines

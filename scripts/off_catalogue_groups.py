@@ -10,7 +10,9 @@ voxels.  Prints one markdown row per group: views, mean IoU, the median
 height / width of the occupied box (y extent over the larger of the x and
 z extents, in cells) of the predictions (at the report's threshold) and of
 the true shapes, the spread of both (mean pairwise IoU, one view per
-model), pose Med-Err / Acc pi/6 and, where the fit stretched V
+model), pose Med-Err / Acc pi/6, the silhouette-aware pose where the
+report has it (``pose_err_sil_deg``: the error over the poses whose
+silhouette of the true object is the view's) and, where the fit stretched V
 (``[model] fit_scale_lr``), the median stretch along x, y, z.  Where the
 report's run is still there (report.json's ``run.dir``), also the height /
 width of the run's mean shape at the same threshold and how far the
@@ -87,6 +89,9 @@ def group_rows(P, true_voxels, meanshape=None) -> list[dict]:
                "hw_true": float(np.nanmedian([height_over_width(t) for t in gt])),
                "spread_pred": E.shape_spread(pred[first]), "spread_true": E.shape_spread(gt[first]),
                "pose_median_deg": pose["median_deg"], "pose_acc_pi6": pose["acc_pi6"]}
+        if "pose_err_sil_deg" in P:
+            sil = E.pose_summary(np.asarray(P["pose_err_sil_deg"])[ix])
+            row["pose_sil_median_deg"], row["pose_sil_acc_pi6"] = sil["median_deg"], sil["acc_pi6"]
         if hw_mean is not None:
             row["hw_mean"] = hw_mean
             row["followed"] = followed(row["hw_pred"], row["hw_true"], hw_mean)
@@ -125,9 +130,11 @@ def read_predictions(path) -> dict:
 def markdown(rows) -> list[str]:
     stretch = any("stretch" in r for r in rows)
     mean = all("hw_mean" in r for r in rows)
+    sil = all("pose_sil_median_deg" in r for r in rows)
     head = ("| group | views | IoU | height/width: predicted | true |"
             + (" mean shape | of the way |" if mean else "")
             + " spread: predicted | true | pose Med-Err / Acc π/6 |"
+            + (" silhouette-aware |" if sil else "")
             + (" stretch x / y / z |" if stretch else ""))
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
@@ -136,6 +143,8 @@ def markdown(rows) -> list[str]:
                 + (f" {r['hw_mean']:.2f} | {r['followed']:.2f} |" if mean else "")
                 + f" {r['spread_pred']:.3f} | {r['spread_true']:.3f} | "
                 f"{r['pose_median_deg']:.1f}° / {r['pose_acc_pi6']:.2f} |")
+        if sil:
+            line += f" {r['pose_sil_median_deg']:.1f}° / {r['pose_sil_acc_pi6']:.2f} |"
         if stretch:
             line += " " + " / ".join(f"{v:.2f}" for v in r.get("stretch", [])) + " |"
         lines.append(line)

@@ -82,6 +82,13 @@ def test_off_catalogue_groups_reads_proportions_per_group():
     assert rows["tall"]["hw_mean"] == 1.0 and rows["tall"]["followed"] == -1.0
     assert rows["squat"]["followed"] == 1.0
     assert "of the way" in groups.markdown(list(rows.values()))[0]
+    assert "silhouette-aware" not in groups.markdown(list(rows.values()))[0]
+    # with the silhouette-aware errors: their own column, per group
+    P["pose_err_sil_deg"] = np.array([10.0, 5.0, 5.0, 5.0])
+    rows = {r["group"]: r for r in groups.group_rows(P, true)}
+    assert rows["tall"]["pose_sil_acc_pi6"] == 1.0 and rows["tall"]["pose_sil_median_deg"] == 7.5
+    md = groups.markdown(list(rows.values()))
+    assert "silhouette-aware" in md[0] and "7.5° / 1.00" in md[2]
     assert np.isnan(groups.height_over_width(np.zeros((4, 4, 4), bool)))
 
 

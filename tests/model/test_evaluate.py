@@ -115,6 +115,11 @@ def test_numbers_can_be_recomputed_from_the_predictions(report_dir, mug_dataset)
                                E.rotations(P["azimuth_gt"], P["elevation_gt"]))
     assert rep["pose_median_deg"] == pytest.approx(float(np.median(err)), abs=1e-3)
     assert rep["pose_acc_pi6"] == pytest.approx(float(np.mean(err < 30)))
+    # the silhouette-aware error: never above the plain one, summarised the same way
+    sil = P["pose_err_sil_deg"]
+    assert sil.shape == err.shape and (sil <= P["pose_err_deg"] + 1e-6).all()
+    assert rep["pose_sil_median_deg"] == pytest.approx(float(np.median(sil)), abs=1e-6)
+    assert 0.0 <= rep["pose_sil_ambiguous_views_frac"] <= 1.0
     # the ground-truth angles are the dataset's
     from s3d_data import shards
     cams = {(v["model_id"], v["view"]): (v["azimuth"], v["elevation"])
@@ -142,9 +147,10 @@ def test_several_runs_give_one_table(smoke_run, mug_dataset, tmp_path):
     assert [r["label"] for r in rep["runs"]] == ["eval-smoke-run", "eval-smoke-run-2"]
     assert len(rep["table"]) == 2 and "iou" in rep["mean"]
     md = (out / "report.md").read_text()
-    assert md.count("| eval-smoke-run") == 10            # two rows in Tables 1, 1b, 1c, 2, 2b
+    assert md.count("| eval-smoke-run") == 12            # two rows in Tables 1, 1b, 1c, 2, 2b, 2c
     assert md.count("### Table 1:") == 1 and md.count("### Table 2:") == 1
     assert md.count("### Table 1c:") == 1 and md.count("### Table 2b:") == 1
+    assert md.count("### Table 2c:") == 1
     assert "Single-view visual hull" in md and "True shapes" in md
     for label in ("eval-smoke-run", "eval-smoke-run-2"):
         assert (out / label / "report.json").is_file() and (out / label / "predictions.npz").is_file()

@@ -253,3 +253,25 @@ def test_symmetry_sets_and_the_symmetric_error():
     assert M.symmetric_rotation_error_deg(rotation_from_angles(210.0, 20.0), R, sym, "x") < 1e-5
     assert abs(M.symmetric_rotation_error_deg(rotation_from_angles(90.0, 20.0), R, sym, "x")
                - 60.0) < 1e-6
+
+
+def test_silhouette_equivalents_and_the_silhouette_aware_error():
+    from s3d_data.cameras import extrinsics, intrinsics
+    K = intrinsics(64, 52.0)
+    cyl = _grid(lambda x, y, z: (x ** 2 + z ** 2 < 0.16) & (abs(y) < 0.4))
+    mug = _grid(lambda x, y, z: (x ** 2 + z ** 2 < 0.04) & (abs(y) < 0.4))
+    handle = mug | _grid(lambda x, y, z: (x > 0.15) & (x < 0.45) & (abs(y) < 0.3) & (abs(z) < 0.08))
+    R, t = extrinsics(30.0, 20.0, 2.0)
+    assert M.silhouette_equivalent_angles(cyl, K, R, t, 64) == [15.0 * k for k in range(24)]
+    # the handle seen in profile tells every turn apart; pointing along the view
+    # (hidden in front of or behind the body) it cannot tell the half turn
+    side = extrinsics(45.0, 0.0, 2.0)
+    along = extrinsics(90.0, 0.0, 2.0)
+    assert M.silhouette_equivalent_angles(handle, K, *side, 64) == [0.0]
+    angles = M.silhouette_equivalent_angles(handle, K, *along, 64)
+    assert 180.0 in angles and 90.0 not in angles
+    turned = along[0] @ M.rotation_about_up(180.0)
+    assert M.rotation_error_deg(turned, along[0]) == pytest.approx(180.0, abs=1e-6)
+    assert M.silhouette_rotation_error_deg(turned, along[0], angles) < 1e-5
+    assert M.silhouette_rotation_error_deg(turned, side[0], [0.0]) == pytest.approx(
+        M.rotation_error_deg(turned, side[0]), abs=1e-9)

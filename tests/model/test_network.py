@@ -371,3 +371,69 @@ def test_several_starts_take_a_wrong_choice_back():
         assert out.chosen == "selector" and out.network_pose["azimuth"].tolist() == [210.0] * 2
         errors[starts] = M.rotation_error_deg(out.pose()["R"], truth)
     assert (errors[1] > 90.0).all() and (errors[2] < 3.0).all(), errors
+
+
+def test_azimuth_starts_find_a_pose_no_hypothesis_has():
+    from s3d_model import metrics as M
+    from s3d_model.projection import rotation_from_angles
+    shape = _asymmetric_shape()
+    mask, K = _mask_of(shape, 60.0, 25.0)
+    truth = rotation_from_angles(torch.full((2,), 60.0), torch.full((2,), 25.0))
+    errors = {}
+    for extra in (0, 3):
+        # both hypotheses half a turn off: only starts from around the circle reach the truth
+        cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, pose_hypotheses=2,
+                          pose_select="selector", fit_steps=60, fit_lr=1e-6, fit_pose_lr=1.0,
+                          fit_starts=2, fit_azimuth_starts=extra)
+        model = network.build_model(cfg, shape, (0.0, 40.0), 64,
+                                    basis=np.zeros((1,) + shape.shape, np.float32))
+        az = torch.tensor([[240.0, 250.0], [240.0, 250.0]])
+        el = torch.full((2, 2), 25.0)
+        rad = torch.deg2rad(az)
+        pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el,
+                "R": rotation_from_angles(az, el), "logits": torch.tensor([[1.0, 0.0]] * 2)}
+        model.pose = lambda code, pose=pose: pose
+        out = model.infer(_images(2), mask, K, 2.0, 32, 32)
+        fitted, out.fitted_pose = out.fitted_pose, None   # the starts as infer made them, before the fit
+        starts = model._fit_starts(out, {}, out.network_voxels, mask, K, 2.0, 32, 32)
+        out.fitted_pose = fitted
+        assert starts["azimuth"].shape == (2, 2 + extra)
+        if extra:   # 240 + 90, + 180, + 270: evenly around the circle, at the chosen elevation
+            assert starts["azimuth"][0, 2:].tolist() == pytest.approx([330.0, 60.0, 150.0])
+            assert (starts["elevation"][:, 2:] == 25.0).all()
+        errors[extra] = M.rotation_error_deg(out.pose()["R"], truth)
+    assert (errors[0] > 90.0).all() and (errors[3] < 3.0).all(), errors
+
+
+def test_screened_azimuth_starts_fit_only_the_best_in_full():
+    from s3d_model import metrics as M
+    from s3d_model import fitting
+    from s3d_model.projection import rotation_from_angles
+    shape = _asymmetric_shape()
+    mask, K = _mask_of(shape, 60.0, 25.0)
+    truth = rotation_from_angles(torch.full((2,), 60.0), torch.full((2,), 25.0))
+    cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, pose_hypotheses=2,
+                      pose_select="selector", fit_steps=60, fit_lr=1e-6, fit_pose_lr=1.0,
+                      fit_starts=2, fit_azimuth_starts=3, fit_screen_steps=5)
+    model = network.build_model(cfg, shape, (0.0, 40.0), 64,
+                                basis=np.zeros((1,) + shape.shape, np.float32))
+    az = torch.tensor([[240.0, 250.0], [240.0, 250.0]])
+    el = torch.full((2, 2), 25.0)
+    rad = torch.deg2rad(az)
+    pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el,
+            "R": rotation_from_angles(az, el), "logits": torch.tensor([[1.0, 0.0]] * 2)}
+    model.pose = lambda code, pose=pose: pose
+    calls = []
+    real = fitting.fit_to_mask
+
+    def counted(*a, **k):
+        calls.append((a[3]["azimuth"].shape[0], a[9]))   # fits, steps
+        return real(*a, **k)
+    fitting.fit_to_mask = counted
+    try:
+        out = model.infer(_images(2), mask, K, 2.0, 32, 32)
+    finally:
+        fitting.fit_to_mask = real
+    # 2 images x 5 starts screened for 5 steps, then the 2 best of each fitted in full
+    assert calls == [(10, 5), (4, 60)]
+    assert (M.rotation_error_deg(out.pose()["R"], truth) < 3.0).all()

@@ -96,6 +96,12 @@ def test_protocol_end_to_end_then_resumed(mug_dataset, tmp_path):
     gain = by_label["mug-selfsup"]["iou"] - ms
     assert f"Ours: silhouettes only: mug {gain:+.3f}" in text.split("### Table 1c")[0]
     assert "| Ours: silhouettes only | " in text and "14.6 / 0.70" in text
+    sel = by_label["mug-selfsup"]
+    assert "mug silhouette-aware" in text and "Test views with another pose of the same" in text
+    row = next(line for line in text.split("### Table 2")[1].splitlines()
+               if line.startswith("| Ours: silhouettes only |"))
+    assert row.split("|")[4].strip() == (f"{sel['pose_sil_median_deg']:.1f} / "
+                                         f"{sel['pose_sil_acc_pi6']:.2f}")
     assert (out / "meanshape" / "mug.png").is_file() and (out / "meanshape" / "mug.obj").is_file()
     assert not (out / "data" / "mug" / "meanshape.png").exists()  # the dataset is untouched
     times = json.loads((out / "times.json").read_text())
