@@ -936,6 +936,39 @@ def tables_markdown(reports):
     return _shape_tables(reports, cols, first) + _pose_table(reports, cols, first)
 
 
+def _fit_line(r) -> str:
+    """details_markdown's line on the test-time fit of report ``r``."""
+    pose = (f"the pose refined with it at {r['fit_pose_lr']:g}° a step"
+            if r.get("fit_pose_lr") else "the pose held")
+    pose += f", from the {r['fit_starts']} best hypotheses" if r.get("fit_starts", 1) > 1 \
+        else ""
+    if r.get("fit_azimuth_starts"):
+        pose += f" and {r['fit_azimuth_starts']} azimuths evenly around the circle"
+        if r.get("fit_screen_steps"):
+            pose += (f" (each fitted {r['fit_screen_steps']} steps, the "
+                     f"{r['fit_starts']} best then in full)")
+    if r.get("fit_scale_lr"):
+        used = r.get("fit_scale_axes_used", r.get("fit_scale_axes", "xyz"))
+        axes = ("along each axis" if used == "xyz" else
+                "in width (x and z together) and height")
+        if r.get("fit_scale_axes") == "auto":
+            wc = r.get("width_coupling")
+            axes += (f" (auto: the category's width coupling "
+                     f"{'unmeasured' if wc is None else format(wc, '.2f')})")
+        prior = r.get("fit_scale_prior_width" if used == "width" else "fit_scale_prior",
+                      r["fit_scale_prior"])
+        pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
+                 f"{prior:g} on the log scales)")
+    return (f"- Test-time fit to each input's mask from the network's answer "
+            f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
+            f"{r['fit_prior']:g}{' per unit of mask area' if r.get('fit_per_area') else ''}"
+            f", {pose}; {r['fit_source']}): the network alone "
+            f"scores IoU {r['iou_network']:.3f} (threshold "
+            f"{r['iou_network_threshold']:g}), spread {r['spread_iou_network']:.3f}, "
+            f"pose Med-Err {_f(r['pose_median_deg_network'], 1)}° / Acc π/6 "
+            f"{_f(r['pose_acc_pi6_network'], 2)}.")
+
+
 def details_markdown(r):
     """The protocol and the numbers behind Tables 1 and 2 for one run."""
     L = [f"### {r.get('label')}: details", ""]
@@ -970,35 +1003,7 @@ def details_markdown(r):
         L.append("  | mean shape val IoU | " + " | ".join(f"{ms[t]:.3f}" for t in show) + " |")
         L.append("")
     if r.get("fit_steps"):
-        pose = (f"the pose refined with it at {r['fit_pose_lr']:g}° a step"
-                if r.get("fit_pose_lr") else "the pose held")
-        pose += f", from the {r['fit_starts']} best hypotheses" if r.get("fit_starts", 1) > 1 \
-            else ""
-        if r.get("fit_azimuth_starts"):
-            pose += f" and {r['fit_azimuth_starts']} azimuths evenly around the circle"
-            if r.get("fit_screen_steps"):
-                pose += (f" (each fitted {r['fit_screen_steps']} steps, the "
-                         f"{r['fit_starts']} best then in full)")
-        if r.get("fit_scale_lr"):
-            used = r.get("fit_scale_axes_used", r.get("fit_scale_axes", "xyz"))
-            axes = ("along each axis" if used == "xyz" else
-                    "in width (x and z together) and height")
-            if r.get("fit_scale_axes") == "auto":
-                wc = r.get("width_coupling")
-                axes += (f" (auto: the category's width coupling "
-                         f"{'unmeasured' if wc is None else format(wc, '.2f')})")
-            prior = r.get("fit_scale_prior_width" if used == "width" else "fit_scale_prior",
-                          r["fit_scale_prior"])
-            pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
-                     f"{prior:g} on the log scales)")
-        L.append(f"- Test-time fit to each input's mask from the network's answer "
-                 f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
-                 f"{r['fit_prior']:g}{' per unit of mask area' if r.get('fit_per_area') else ''}"
-                 f", {pose}; {r['fit_source']}): the network alone "
-                 f"scores IoU {r['iou_network']:.3f} (threshold "
-                 f"{r['iou_network_threshold']:g}), spread {r['spread_iou_network']:.3f}, "
-                 f"pose Med-Err {_f(r['pose_median_deg_network'], 1)}° / Acc π/6 "
-                 f"{_f(r['pose_acc_pi6_network'], 2)}.")
+        L.append(_fit_line(r))
     L.append(f"- Pose: Med-Err {_f(r['pose_median_deg'], 1)}°, Acc π/6 "
              f"{_f(r['pose_acc_pi6'], 2)}, mean {_f(r['pose_mean_deg'], 1)}°, azimuth "
              f"median error {_f(r['azimuth_median_deg'], 1)}°; best hypothesis (oracle) "

@@ -443,8 +443,8 @@ def silhouette_equivalent_angles(voxels, K, R, t, image_size, min_iou=SYMMETRY_M
     (:func:`symmetry_set`) gives the same silhouette from every view; this
     holds per view, so it also counts what one view hides (a mug's handle
     behind its body, a handle too thin for the image)."""
-    import torch  # here: the rest of this module runs on numpy alone
-
+    # here: the rest of this module runs on numpy alone
+    import torch
     from .projection import project_silhouette
 
     angles = [k * step_deg for k in range(int(round(360.0 / step_deg)))]
