@@ -900,24 +900,27 @@ def _pose_table(reports, cols, first):
     for r in reports:
         lines.append(pose_row(_method(r), {r["dataset_sha256"]: (r["pose_median_deg"],
                                                                  r["pose_acc_pi6"])}))
-    lines += ["", f"### Table 2b: viewpoint, symmetry-aware ({reports[0]['split']} split; the "
-                  "smallest geodesic error over the rotations the object's symmetries make "
-                  "equivalent)", "", head, sep]
-    for r in reports:
-        lines.append(pose_row(_method(r), {r["dataset_sha256"]: (r["pose_sym_median_deg"],
-                                                                 r["pose_sym_acc_pi6"])}))
+
+    def aware_table(title, over, rows, key):
+        """A pose table of ``rows`` by ``pose_<key>_median_deg`` / ``_acc_pi6``."""
+        return ([f"### {title} ({reports[0]['split']} split; the smallest geodesic error "
+                 f"over {over})", "", head, sep]
+                + [pose_row(_method(r), {r["dataset_sha256"]: (r[f"pose_{key}_median_deg"],
+                                                               r[f"pose_{key}_acc_pi6"])})
+                   for r in rows])
+
+    lines += [""] + aware_table("Table 2b: viewpoint, symmetry-aware",
+                                "the rotations the object's symmetries make equivalent",
+                                reports, "sym")
     shares = ", ".join(f"{lab} {_f(100 * first[k]['pose_symmetric_views_frac'], 0)} % "
                        f"(mirror plane: {first[k]['mirror_plane'] or 'none'})" for k, lab in cols)
     lines += ["", f"Views whose object has a symmetry besides the identity: {shares} "
                   f"({first[cols[0][0]]['pose_sym_definition']}).", ""]
     sil = [r for r in reports if r.get("pose_sil_median_deg") is not None]
     if sil:
-        lines += [f"### Table 2c: viewpoint, silhouette-aware ({reports[0]['split']} split; the "
-                  "smallest geodesic error over the poses whose silhouette of the true object "
-                  "is the view's own)", "", head, sep]
-        for r in sil:
-            lines.append(pose_row(_method(r), {r["dataset_sha256"]: (r["pose_sil_median_deg"],
-                                                                     r["pose_sil_acc_pi6"])}))
+        lines += aware_table("Table 2c: viewpoint, silhouette-aware",
+                             "the poses whose silhouette of the true object is the view's own",
+                             sil, "sil")
         shares = ", ".join(f"{lab} {_f(100 * first[k]['pose_sil_ambiguous_views_frac'], 0)} %"
                            for k, lab in cols
                            if first[k].get("pose_sil_ambiguous_views_frac") is not None)

@@ -348,6 +348,24 @@ def test_the_test_time_fit_refines_the_pose_within_the_elevation_range():
     assert torch.equal(out.pose(out.chosen)["R"], out.network_pose["R"])
 
 
+def _fit_model(shape, hypotheses_az, **fit):
+    """A 2-hypothesis model of ``shape`` whose pose head always answers
+    ``hypotheses_az`` at 25° elevation (the selector picks the first), with
+    the test-time fit of ``fit`` (ModelConfig keys)."""
+    from s3d_model.projection import rotation_from_angles
+    cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, pose_hypotheses=2,
+                      pose_select="selector", fit_steps=60, fit_lr=1e-6, fit_pose_lr=1.0, **fit)
+    model = network.build_model(cfg, shape, (0.0, 40.0), 64,
+                                basis=np.zeros((1,) + shape.shape, np.float32))
+    az = torch.tensor([hypotheses_az] * 2)
+    el = torch.full((2, 2), 25.0)
+    rad = torch.deg2rad(az)
+    pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el,
+            "R": rotation_from_angles(az, el), "logits": torch.tensor([[1.0, 0.0]] * 2)}
+    model.pose = lambda code, pose=pose: pose
+    return model
+
+
 def test_several_starts_take_a_wrong_choice_back():
     from s3d_model import metrics as M
     from s3d_model.projection import rotation_from_angles
@@ -356,17 +374,8 @@ def test_several_starts_take_a_wrong_choice_back():
     truth = rotation_from_angles(torch.full((2,), 60.0), torch.full((2,), 25.0))
     errors = {}
     for starts in (1, 2):
-        cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, pose_hypotheses=2,
-                          pose_select="selector", fit_steps=60, fit_lr=1e-6, fit_pose_lr=1.0,
-                          fit_starts=starts)
-        model = network.build_model(cfg, shape, (0.0, 40.0), 64,
-                                    basis=np.zeros((1,) + shape.shape, np.float32))
-        az = torch.tensor([[210.0, 68.0], [210.0, 68.0]])   # the selector picks the wrong one
-        el = torch.full((2, 2), 25.0)
-        rad = torch.deg2rad(az)
-        pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el,
-                "R": rotation_from_angles(az, el), "logits": torch.tensor([[1.0, 0.0]] * 2)}
-        model.pose = lambda code, pose=pose: pose
+        # the selector picks the wrong one
+        model = _fit_model(shape, [210.0, 68.0], fit_starts=starts)
         out = model.infer(_images(2), mask, K, 2.0, 32, 32)
         assert out.chosen == "selector" and out.network_pose["azimuth"].tolist() == [210.0] * 2
         errors[starts] = M.rotation_error_deg(out.pose()["R"], truth)
@@ -382,17 +391,7 @@ def test_azimuth_starts_find_a_pose_no_hypothesis_has():
     errors = {}
     for extra in (0, 3):
         # both hypotheses half a turn off: only starts from around the circle reach the truth
-        cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, pose_hypotheses=2,
-                          pose_select="selector", fit_steps=60, fit_lr=1e-6, fit_pose_lr=1.0,
-                          fit_starts=2, fit_azimuth_starts=extra)
-        model = network.build_model(cfg, shape, (0.0, 40.0), 64,
-                                    basis=np.zeros((1,) + shape.shape, np.float32))
-        az = torch.tensor([[240.0, 250.0], [240.0, 250.0]])
-        el = torch.full((2, 2), 25.0)
-        rad = torch.deg2rad(az)
-        pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el,
-                "R": rotation_from_angles(az, el), "logits": torch.tensor([[1.0, 0.0]] * 2)}
-        model.pose = lambda code, pose=pose: pose
+        model = _fit_model(shape, [240.0, 250.0], fit_starts=2, fit_azimuth_starts=extra)
         out = model.infer(_images(2), mask, K, 2.0, 32, 32)
         fitted, out.fitted_pose = out.fitted_pose, None   # the starts as infer made them, before the fit
         starts = model._fit_starts(out, {}, out.network_voxels, mask, K, 2.0, 32, 32)
@@ -412,17 +411,8 @@ def test_screened_azimuth_starts_fit_only_the_best_in_full():
     shape = _asymmetric_shape()
     mask, K = _mask_of(shape, 60.0, 25.0)
     truth = rotation_from_angles(torch.full((2,), 60.0), torch.full((2,), 25.0))
-    cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, pose_hypotheses=2,
-                      pose_select="selector", fit_steps=60, fit_lr=1e-6, fit_pose_lr=1.0,
-                      fit_starts=2, fit_azimuth_starts=3, fit_screen_steps=5)
-    model = network.build_model(cfg, shape, (0.0, 40.0), 64,
-                                basis=np.zeros((1,) + shape.shape, np.float32))
-    az = torch.tensor([[240.0, 250.0], [240.0, 250.0]])
-    el = torch.full((2, 2), 25.0)
-    rad = torch.deg2rad(az)
-    pose = {"cos": torch.cos(rad), "sin": torch.sin(rad), "azimuth": az, "elevation": el,
-            "R": rotation_from_angles(az, el), "logits": torch.tensor([[1.0, 0.0]] * 2)}
-    model.pose = lambda code, pose=pose: pose
+    model = _fit_model(shape, [240.0, 250.0], fit_starts=2, fit_azimuth_starts=3,
+                       fit_screen_steps=5)
     calls = []
     real = fitting.fit_to_mask
 
