@@ -440,7 +440,7 @@ class S3DNet(nn.Module):
                 cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
                 base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior,
                 self.fit_scale_axes,
-                cfg.fit_screen_steps if cfg.fit_azimuth_starts else 0, cfg.fit_starts)
+                cfg.fit_screen_steps, cfg.fit_starts)
             out.network_voxels, out.network_pose = V, out.pose()
             out.residual = self._plus_basis(base, c)
             out.voxels = self.compose(out.residual).float()
