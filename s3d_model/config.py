@@ -190,6 +190,17 @@ class ModelConfig(_Config):
     where the run's category has its depth follow its width (the run
     record's ``width_coupling``, measured on the train split's voxels, at
     least :data:`s3d_model.fitting.WIDTH_COUPLING_MIN`), else ``xyz``."""
+    stretch_head: str = setting("none", choices=("none", "width", "xyz", "auto"))
+    """A head of the code that predicts, per image, a stretch s of V about
+    the cube's centre along its axes (:func:`s3d_model.fitting.stretch`,
+    log s bounded to +-log 3 by a tanh): ``width``, one scale for x and z
+    and one for y; ``xyz``, one per axis; ``auto``, as ``fit_scale_axes``
+    resolves it for the run's category.  It learns with the pose, in
+    stage 1 too, where the hypotheses are then scored with the mean shape
+    stretched as the image asks, so that a template of the catalogue's
+    proportions can fit an object of others; the test-time fit's stretch
+    starts from it (its prior then about the network's stretch).  Starts at
+    s = 1.  ``none``: V is the network's unstretched."""
     mirror: bool = setting(False)
     """V is made symmetric about the category's mirror plane, V = (V + M V)/2
     (the plane x = 0 or z = 0 measured on the train split's voxels and
@@ -322,6 +333,10 @@ class TrainConfig(_Config):
     smooth_weight: float = setting(0.0, 0.0, 1e6)
     """Weight of a smoothness term on dV (mean squared difference of
     neighbouring cells), stage 2."""
+    stretch_prior: float = setting(0.0, 0.0, 1e6)
+    """Weight of mean(log(s)^2) of the network's stretch (``[model]
+    stretch_head``) in the loss, both stages: it keeps the stretch near 1
+    where the silhouette does not ask for one."""
     cross_weight: float = setting(0.0, 0.0, 1e6)
     """Weight of cross-instance consistency (as UNICORN), stage 2: each
     image's V is also projected through the pose of the batch's image whose
@@ -391,6 +406,8 @@ class TrainConfig(_Config):
         if m.shape_prior == "none" and m.basis_size:
             raise ConfigError('[model] basis_size needs shape_prior = "meanshape" (the basis '
                               "is about the mean shape)")
+        if self.stretch_prior and m.stretch_head == "none":
+            raise ConfigError('stretch_prior needs [model] stretch_head = "width" or "xyz"')
         if self.basis_prior and not m.basis_size:
             raise ConfigError("basis_prior needs [model] basis_size > 0")
         if m.fit_steps and not m.basis_size:

@@ -77,7 +77,8 @@ def scale_axes(setting: str, coupling: float | None) -> str:
 
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
                 steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None,
-                per_area=False, scale_lr=0.0, scale_prior=0.0, scale_axes="xyz"):
+                per_area=False, scale_lr=0.0, scale_prior=0.0, scale_axes="xyz",
+                scale_start=None):
     """Basis coefficients (and a pose) fitted to each image's mask.
 
     compose: dV (B, N, N, N) -> V (B, N, N, N) in [0, 1] (the network's
@@ -96,14 +97,16 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     :func:`stretch` (0: no stretch), scale_prior: weight of mean(log(s)^2)
     over x, y, z; scale_axes: ``"xyz"`` (three scales apart) or
     ``"width"`` (one for x and z, one for y: the depth the silhouette cannot
-    see stretches as its width does).
+    see stretches as its width does); scale_start: (B, 3) log scales the
+    stretch starts from and its prior is about (the network's, ``[model]
+    stretch_head``; with scale_lr = 0 V is stretched by them as they are),
+    or None: zeros.
 
     Returns (c (B, K), pose, loss (B,), log_scale (B, 3)): c float32; with
     ``pose_lr`` > 0 the fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)),
     ``elevation`` (B,) and ``R`` (B, 3, 3), else ``pose`` as given; each
     image's objective at the end (data term + prior terms); the fitted log
-    scales along x, y, z (zeros without ``scale_lr``: V is then not
-    stretched).  Everything detached.  Runs with gradients even inside
+    scales along x, y, z (``scale_start``, or zeros, without ``scale_lr``).  Everything detached.  Runs with gradients even inside
     ``torch.no_grad()``; only c, the angles and the log scales are
     optimised, never a weight of the network.
     """
@@ -115,10 +118,8 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
         c = coefficients.detach().float().clone().requires_grad_(True)
         az = pose["azimuth"].detach().float().clone().requires_grad_(pose_lr > 0)
         el = pose["elevation"].detach().float().clone().requires_grad_(pose_lr > 0)
-        free = c.new_zeros(len(c), 3 if scale_axes == "xyz" else 2).requires_grad_(scale_lr > 0)
-
-        def log_scales():
-            return free if scale_axes == "xyz" else free[:, [0, 1, 0]]
+        free, moved, log_scales = _log_scales(len(c), scale_axes, scale_lr, scale_start, c)
+        stretched = scale_lr > 0 or scale_start is not None
         groups = [{"params": [c], "lr": lr}]
         if pose_lr > 0:
             groups.append({"params": [az, el], "lr": pose_lr})
@@ -133,9 +134,9 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
             R = rotation_from_angles(az, el) if pose_lr > 0 else pose["R"].detach().float()
             # the stretch read at the rays' samples: no grid resampled per step
             sil = project_silhouette(V, K_s, R, t, size, depth_samples,
-                                     scale=torch.exp(log_s) if scale_lr > 0 else None)
+                                     scale=torch.exp(log_s) if stretched else None)
             return (misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
-                    + scale_prior * (log_s ** 2).mean(-1))
+                    + scale_prior * (moved() ** 2).mean(-1))
 
         for _ in range(steps):
             loss = objective().sum()
@@ -154,6 +155,21 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     return c.detach(), _pose(az, el, rotation_from_angles(az, el)), final, log_s.detach()
 
 
+def _log_scales(B, scale_axes, scale_lr, scale_start, like):
+    """The fit's stretch: (its free parameters (B, 3 or 2), moved() -> (B, 3)
+    the fit's own part of the log scales, which its prior weighs,
+    log_scales() -> (B, 3) the log scales, scale_start plus that part)."""
+    free = like.new_zeros(B, 3 if scale_axes == "xyz" else 2).requires_grad_(scale_lr > 0)
+    start = None if scale_start is None else scale_start.detach().float()
+
+    def moved():
+        return free if scale_axes == "xyz" else free[:, [0, 1, 0]]
+
+    def log_scales():
+        return moved() if start is None else start + moved()
+    return free, moved, log_scales
+
+
 def _pose(az, el, R):
     """The pose dict of :meth:`s3d_model.network.Inference.pose` from angles and R."""
     rad = torch.deg2rad(az)
@@ -163,7 +179,7 @@ def _pose(az, el, R):
 def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, size,
                     depth_samples, steps, prior, lr, pose_lr=0.0, elevation_range=None,
                     base=None, per_area=False, scale_lr=0.0, scale_prior=0.0,
-                    scale_axes="xyz", screen_steps=0, keep=0):
+                    scale_axes="xyz", screen_steps=0, keep=0, scale_start=None):
     """:func:`fit_to_mask` from S start poses per image, keeping for each
     image the start whose fit ends with the lowest objective.
 
@@ -172,7 +188,8 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
     S times).  screen_steps, keep: with both > 0 and keep < S, every start
     is first fitted ``screen_steps`` steps and only the ``keep`` with the
     lowest objective then (in the order of ``starts`` among equals) are
-    fitted in full from their start poses.  Returns (c (B, K), pose (B,),
+    fitted in full from their start poses; scale_start (B, 3) or None as
+    :func:`fit_to_mask`'s.  Returns (c (B, K), pose (B,),
     winner (B,) long index into S, log_scale (B, 3)); pose has ``cos``,
     ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3).  With S = 1
     this is :func:`fit_to_mask` from that start.
@@ -191,7 +208,8 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
         def rep(x):
             return None if x is None else x.repeat_interleave(s, 0)
         return fit_to_mask(compose, basis, rep(coefficients), flat, rep(mask), rep(K), distance,
-                           size, depth_samples, n_steps, *args, rep(base), *rest)
+                           size, depth_samples, n_steps, *args, rep(base), *rest,
+                           rep(scale_start))
 
     index = torch.arange(S, device=starts["azimuth"].device).expand(B, S)
     if screen_steps > 0 and 0 < keep < S:

@@ -19,7 +19,9 @@ through the true camera instead (a diagnostic; no pose is learnt).  In
 stage 2 the shape pays its penalties (``residual_l2``, ``basis_prior``,
 ``smooth_weight``) and, with ``cross_weight``, each V is also scored
 against the mask of the batch's image whose shape is nearest, through that
-image's pose.
+image's pose.  With ``[model] stretch_head`` every V (and, scoring the
+hypotheses, the mean shape) is seen stretched by the network's per-image
+stretch, in both stages, with ``stretch_prior`` on its log.
 
 ``voxels`` (the paper's "3D supervision" baseline): binary cross-entropy of
 V against the ground-truth voxels (or 1 - soft IoU, ``voxel_loss``) plus
@@ -36,6 +38,7 @@ import torch.nn.functional as F
 from scipy.ndimage import distance_transform_edt
 
 from .config import TrainConfig
+from .fitting import stretch
 from .network import S3DNet, silhouette_errors
 from .projection import camera_translation, project_silhouette
 
@@ -50,15 +53,18 @@ def _shape(model: S3DNet, code, stage: int):
     return coeff, dv, V.float()
 
 
-def _best_hypotheses(model: S3DNet, pose, V, batch, cfg: TrainConfig, distance: float):
+def _best_hypotheses(model: S3DNet, pose, V, batch, cfg: TrainConfig, distance: float,
+                     scale=None):
     """(B,) index of the hypothesis whose silhouette (at ``hypothesis_size``,
-    no gradients) best matches each mask; with ``balance_weight`` an
+    no gradients; the shape stretched by the network's ``scale`` (B, 3)
+    where it has one) best matches each mask; with ``balance_weight`` an
     over-used hypothesis (its share of recent wins, ``model.usage``, above
     1 / M) must fit better by that margin."""
     V_h = (model.meanshape.float().expand(V.shape[0], -1, -1, -1)
            if cfg.data.hypothesis_shape == "meanshape" else V.detach())
     err = silhouette_errors(V_h, batch["K"], pose["R"].detach(), distance, batch["mask"],
-                            cfg.data.hypothesis_size, cfg.data.hypothesis_depth_samples)
+                            cfg.data.hypothesis_size, cfg.data.hypothesis_depth_samples,
+                            None if scale is None else scale.detach())
     if cfg.balance_weight <= 0:
         return err.argmin(1)
     m = err.shape[1]
@@ -103,13 +109,14 @@ def distance_to_mask(mask):
     return torch.from_numpy(d.astype(np.float32)).to(mask.device)
 
 
-def _pose_terms(model: S3DNet, pose, batch, cfg: TrainConfig, distance: float, V, parts):
+def _pose_terms(model: S3DNet, pose, batch, cfg: TrainConfig, distance: float, V, scale,
+                parts):
     """(chosen hypothesis per image, the selector's and student's loss) of
     the silhouette supervision."""
     B, m = pose["azimuth"].shape
     loss = 0.0
     if m > 1:
-        best = _best_hypotheses(model, pose, V, batch, cfg, distance)
+        best = _best_hypotheses(model, pose, V, batch, cfg, distance, scale)
         ce = F.cross_entropy(pose["logits"], best)
         loss = loss + cfg.selector_weight * ce
         parts["selector_ce"] = float(ce.detach())
@@ -155,16 +162,28 @@ def _shape_penalties(coeff, dv, cfg: TrainConfig, parts):
     return loss
 
 
-def _cross_instance(V, R, batch, t, cfg: TrainConfig, parts):
-    """Each V against the mask of the batch's other image whose V is nearest,
-    through that image's pose (no gradient to the pose)."""
+def _stretch_terms(model: S3DNet, code, cfg: TrainConfig, parts):
+    """(the network's log stretch log(s) (B, 3) or None, its prior's loss):
+    ``[model] stretch_head``, ``stretch_prior``."""
+    log_s = model.log_scale(code)
+    if log_s is None:
+        return None, 0.0
+    parts["stretch_abs_log"] = float(log_s.detach().abs().mean())
+    loss = cfg.stretch_prior * (log_s ** 2).mean() if cfg.stretch_prior > 0 else 0.0
+    return log_s, loss
+
+
+def _cross_instance(V, scale, R, batch, t, cfg: TrainConfig, parts):
+    """Each V (stretched by its ``scale``, or None) against the mask of the
+    batch's other image whose V is nearest, through that image's pose (no
+    gradient to the pose)."""
     with torch.no_grad():
         flat = V.detach().flatten(1)
         dist = torch.cdist(flat, flat)
         dist.fill_diagonal_(float("inf"))
         j = dist.argmin(1)
     sil = project_silhouette(V, batch["K"][j], R[j].detach(), t, cfg.data.silhouette_size,
-                             cfg.data.depth_samples, ray=cfg.ray)
+                             cfg.data.depth_samples, ray=cfg.ray, scale=scale)
     cross = silhouette_term(sil, batch["mask"][j], cfg.silhouette_loss)
     parts["loss_cross"] = float(cross.detach())
     return cfg.cross_weight * cross
@@ -177,14 +196,17 @@ def silhouette_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance
     pose = model.pose(code.float())
     B = V.shape[0]
     parts = {}
+    log_s, loss = _stretch_terms(model, code.float(), cfg, parts)
+    scale = None if log_s is None else torch.exp(log_s)
     if cfg.data.pose == "true":
-        loss, R, azimuth = 0.0, batch["R"], batch["azimuth"]
+        R, azimuth = batch["R"], batch["azimuth"]
     else:
-        chosen, loss = _pose_terms(model, pose, batch, cfg, distance, V, parts)
+        chosen, pose_loss = _pose_terms(model, pose, batch, cfg, distance, V, scale, parts)
+        loss = loss + pose_loss
         R, azimuth = chosen["R"], chosen["azimuth"]
     t = camera_translation(B, distance, V.device)
     sil = project_silhouette(V, batch["K"], R, t, cfg.data.silhouette_size,
-                             cfg.data.depth_samples, ray=cfg.ray)
+                             cfg.data.depth_samples, ray=cfg.ray, scale=scale)
     loss_sil = silhouette_term(sil, batch["mask"], cfg.silhouette_loss)
     loss = loss + loss_sil
     parts["loss_sil"] = float(loss_sil.detach())
@@ -195,7 +217,7 @@ def silhouette_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance
     if stage == 2:
         loss = loss + _shape_penalties(coeff, dv, cfg, parts)
         if cfg.cross_weight > 0 and B > 1:
-            loss = loss + _cross_instance(V, R, batch, t, cfg, parts)
+            loss = loss + _cross_instance(V, scale, R, batch, t, cfg, parts)
     parts["azimuth"] = azimuth.detach()
     return loss, parts
 
@@ -205,6 +227,10 @@ def voxel_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: flo
     the student head's, where the network has one, on the true pose)."""
     code = model.encode(batch["rgb"])
     _, _, V = _shape(model, code, stage)
+    parts = {}
+    log_s, loss = _stretch_terms(model, code.float(), cfg, parts)
+    if log_s is not None:   # stage 1 too: the stretch learns with the pose
+        V = stretch(V, log_s)
     shape = voxel_term(V, batch["voxels"].float(), cfg.voxel_loss)
     pose = model.pose(code.float())
     az = torch.deg2rad(batch["azimuth"])
@@ -213,8 +239,8 @@ def voxel_loss(model: S3DNet, batch, cfg: TrainConfig, stage: int, distance: flo
     best = err.detach().argmin(1)
     ar = torch.arange(err.shape[0], device=err.device)
     loss_pose = err[ar, best].mean()
-    loss = (shape if stage == 2 else 0.0) + loss_pose
-    parts = {"loss_voxels": float(shape.detach()), "loss_pose": float(loss_pose.detach())}
+    loss = loss + (shape if stage == 2 or log_s is not None else 0.0) + loss_pose
+    parts.update(loss_voxels=float(shape.detach()), loss_pose=float(loss_pose.detach()))
     if pose["logits"] is not None:
         ce = F.cross_entropy(pose["logits"], best)
         loss = loss + cfg.selector_weight * ce

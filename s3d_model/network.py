@@ -156,18 +156,43 @@ class BasisHead(nn.Module):
         return self.fc(code)
 
 
+STRETCH_BOUND = math.log(3.0)
+"""Bound of the network's log stretch per axis (``[model] stretch_head``):
+1/3 to 3 times the template's size, past the 1/2 to 2 of the off-catalogue
+mugs' and chairs' proportions."""
+
+
+class StretchHead(nn.Module):
+    """code -> log scales (B, 3) along x, y, z of the stretch of V
+    (``[model] stretch_head``; ``width``: x and z one value), bounded by
+    :data:`STRETCH_BOUND`, starting at 0 (no stretch)."""
+
+    def __init__(self, code_size: int, axes: str):
+        super().__init__()
+        self.axes = axes
+        self.fc = nn.Linear(code_size, 3 if axes == "xyz" else 2)
+        nn.init.zeros_(self.fc.weight)
+        nn.init.zeros_(self.fc.bias)
+
+    def forward(self, code):
+        raw = STRETCH_BOUND * torch.tanh(self.fc(code) / STRETCH_BOUND)
+        return raw if self.axes == "xyz" else raw[:, [0, 1, 0]]
+
+
 MIRROR_AXES = {"x": 0, "z": 2}
 """Voxel axis ([x, y, z]) that a category's mirror plane (x = 0, z = 0) flips."""
 
 
-def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples):
+def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples, scale=None):
     """How well each pose hypothesis explains a mask: (B, M) mean squared
     difference between the silhouette of ``voxels[b]`` (B, N, N, N) seen
     through each rotation ``R[b, m]`` (B, M, 3, 3) -- K (B, 3, 3) of the
     mask's image, t = (0, 0, ``distance``) -- rendered at ``size`` pixels
     with ``depth_samples`` per ray, and ``mask[b]`` (B, H, H) box-filtered
-    to ``size`` (which must divide H).  The training's best hypothesis and
-    the test-time re-projection choice are both its argmin; no gradients."""
+    to ``size`` (which must divide H); ``scale`` (B, 3) or None: each V
+    stretched along x, y, z by it (:func:`project_silhouette`).  The
+    training's best hypothesis and the test-time re-projection choice are
+    both its argmin; no gradients."""
     B, m = R.shape[:2]
     with torch.no_grad():
         mask_s, K_s = at_silhouette_size(mask, K.float(), size)
@@ -175,7 +200,9 @@ def silhouette_errors(voxels, K, R, distance, mask, size, depth_samples):
         t = camera_translation(B * m, distance, voxels.device)
         sil = project_silhouette(voxels.float().repeat_interleave(m, 0),
                                  K_s.repeat_interleave(m, 0), R.float().reshape(B * m, 3, 3), t,
-                                 size, depth_samples)
+                                 size, depth_samples,
+                                 scale=None if scale is None else
+                                 scale.float().repeat_interleave(m, 0))
         return ((sil.reshape(B, m, size, size) - mask_s) ** 2).mean((-1, -2))
 
 
@@ -222,8 +249,12 @@ class Inference:
     """The pose after the fit (the chosen one, refined with ``fit_pose_lr``),
     which :meth:`pose` then returns; None without a fit."""
     fitted_scale: torch.Tensor | None = None
-    """(B, 3) the fit's stretch of V along x, y, z (``[model] fit_scale_lr``;
-    ``voxels`` is stretched by it, ``residual`` is not), or None without one."""
+    """(B, 3) the stretch of V along x, y, z that ``voxels`` has (the fit's,
+    ``[model] fit_scale_lr``, from the network's; else the network's,
+    ``stretch_head``); ``residual`` is not stretched.  None without either."""
+    network_scale: torch.Tensor | None = None
+    """(B, 3) the network's stretch (``[model] stretch_head``), which
+    ``network_voxels`` (or, without a fit, ``voxels``) has; None without one."""
 
     def pose(self, choice: str | None = None) -> dict:
         """The pose of ``choice`` per image: cos, sin, azimuth, elevation (B,),
@@ -281,15 +312,19 @@ class S3DNet(nn.Module):
         self.pose_head = PoseHead(cfg, self.encoder.code_size)
         self.decoder = ShapeDecoder(cfg, self.encoder.code_size) if cfg.free_residual else None
         self.basis_head = BasisHead(self.encoder.code_size, k) if k else None
+        self.stretch_head = (StretchHead(self.encoder.code_size,
+                                         scale_axes(cfg.stretch_head, self.width_coupling))
+                             if cfg.stretch_head != "none" else None)
 
     def param_groups(self):
         """{part name: its parameters}, for per-part learning rates and the
-        frozen stage: the shape's parts (decoder, basis head) are ``decoder``."""
+        frozen stage: the shape's parts (decoder, basis head) are ``decoder``;
+        the stretch head learns with the pose (``pose``), in stage 1 too."""
         shape = [p for part in (self.decoder, self.basis_head) if part is not None
                  for p in part.parameters()]
-        return {"encoder": list(self.encoder.parameters()),
-                "pose": list(self.pose_head.parameters()),
-                "decoder": shape}
+        pose = [p for part in (self.pose_head, self.stretch_head) if part is not None
+                for p in part.parameters()]
+        return {"encoder": list(self.encoder.parameters()), "pose": pose, "decoder": shape}
 
     def encode(self, rgb):
         """rgb (B, H, W, 3) uint8 or (B, 3, H, W) float in [0, 1] -> code."""
@@ -316,6 +351,11 @@ class S3DNet(nn.Module):
         raw, logits, student = self.pose_head(code)
         return {**self._angles(raw), "logits": logits,
                 "student": self._angles(student) if student is not None else None}
+
+    def log_scale(self, code):
+        """(B, 3) log stretch of V along x, y, z (``[model] stretch_head``),
+        or None without the head."""
+        return None if self.stretch_head is None else self.stretch_head(code)
 
     def coefficients(self, code):
         """Basis coefficients c (B, K) (``[model] basis_size`` > 0)."""
@@ -382,16 +422,17 @@ class S3DNet(nn.Module):
         return {k: v[ar, index] for k, v in pose.items()
                 if k not in ("logits", "student") and v is not None}
 
-    def _reprojection_errors(self, cache, name, V, pose, mask, K, distance, size,
+    def _reprojection_errors(self, cache, name, V, scale, pose, mask, K, distance, size,
                              depth_samples):
         """(B, M) :func:`silhouette_errors` of the hypotheses with the shape of
         choice ``name`` (``silhouette``: V; ``silhouette_meanshape``: the mean
-        shape), computed once per :meth:`infer` call and kept in ``cache``
-        (the choice and the fit's starts both read them)."""
+        shape), both stretched by the network's ``scale`` (B, 3) where it has
+        one, computed once per :meth:`infer` call and kept in ``cache`` (the
+        choice and the fit's starts both read them)."""
         if name not in cache:
             shape = V if name == "silhouette" else self.meanshape.expand(len(V), -1, -1, -1)
             cache[name] = silhouette_errors(shape, K, pose["R"], distance, mask, size,
-                                            depth_samples)
+                                            depth_samples, scale)
         return cache[name]
 
     def infer(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None,
@@ -413,6 +454,8 @@ class S3DNet(nn.Module):
         coeff = self.coefficients(code).float() if self.basis_head is not None else None
         dv = base if coeff is None else self._plus_basis(base, coeff)
         V = self.compose(dv).float()
+        log_s = self.log_scale(code)
+        scale = None if log_s is None else torch.exp(log_s)
         pose = self.pose(code)
         B = pose["azimuth"].shape[0]
         made = {"selector": self.selector_index(pose)}
@@ -427,26 +470,27 @@ class S3DNet(nn.Module):
                 if name not in ("selector", "student"):
                     made[name] = (torch.zeros(B, dtype=torch.long, device=mask.device)
                                   if pose["azimuth"].shape[1] == 1 else
-                                  self._reprojection_errors(errors, name, V, pose, mask, K,
-                                                            distance, size,
+                                  self._reprojection_errors(errors, name, V, scale, pose,
+                                                            mask, K, distance, size,
                                                             depth_samples).argmin(1))
-        out = Inference(V, dv, pose, made, chosen, pose.get("student"))
+        out = Inference(V if log_s is None else stretch(V, log_s), dv, pose, made, chosen,
+                        pose.get("student"), fitted_scale=scale, network_scale=scale)
         cfg = self.cfg
         if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
                 and distance is not None:
             starts = self._fit_starts(out, errors, V, mask, K, distance, size, depth_samples)
-            c, fitted, _, log_s = fit_from_starts(
+            c, fitted, _, fit_log_s = fit_from_starts(
                 self.compose, self.basis, coeff, starts, mask, K, distance, size, depth_samples,
                 cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
                 base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior,
                 self.fit_scale_axes,
-                cfg.fit_screen_steps, cfg.fit_starts)
-            out.network_voxels, out.network_pose = V, out.pose()
+                cfg.fit_screen_steps, cfg.fit_starts, log_s)
+            out.network_voxels, out.network_pose = out.voxels, out.pose()
             out.residual = self._plus_basis(base, c)
             out.voxels = self.compose(out.residual).float()
-            if cfg.fit_scale_lr > 0:
-                out.voxels = stretch(out.voxels, log_s)
-                out.fitted_scale = torch.exp(log_s)
+            if cfg.fit_scale_lr > 0 or log_s is not None:
+                out.voxels = stretch(out.voxels, fit_log_s)
+                out.fitted_scale = torch.exp(fit_log_s)
             out.fitted_pose = fitted
         return out
 
@@ -483,8 +527,8 @@ class S3DNet(nn.Module):
         B, m = hyp["azimuth"].shape
         name = "silhouette" if self.cfg.pose_select_shape == "predicted" else \
             "silhouette_meanshape"
-        order = self._reprojection_errors(errors, name, V, hyp, mask, K, distance, size,
-                                          depth_samples).argsort(1)
+        order = self._reprojection_errors(errors, name, V, out.network_scale, hyp, mask, K,
+                                          distance, size, depth_samples).argsort(1)
         if out.chosen in out.choices:  # a hypothesis: it is the first start already
             order = order[order != out.choices[out.chosen][:, None]].reshape(B, m - 1)
         take = order[:, :S - 1]

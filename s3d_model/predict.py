@@ -26,9 +26,11 @@ Output directory::
     pose.json     azimuth, elevation (degrees), R (OpenCV, x_cam = R x_obj + t),
                   t, K, the hypotheses, threshold, units, fit_steps (the
                   steps of the shape's fit to the mask; 0 without a mask),
-                  fit_stretch (the fit's stretch of the shape along x, y,
-                  z, ``[model] fit_scale_lr``; null without one) and
+                  fit_stretch (the shape's stretch along x, y, z: the
+                  fit's, ``[model] fit_scale_lr``, from the network's,
+                  ``stretch_head``; null without either),
                   fit_stretch_axes (``xyz``, or ``width``: x and z tied)
+                  and network_stretch (the network's; null without a head)
     preview.png   input | network input | surface from the predicted view, +90, +180 deg
 
 The camera (K from the field of view, the distance), the mean shape and
@@ -413,9 +415,19 @@ def run_network(predictor: Predictor, net_rgb, net_mask=None):
                                             if out.network_voxels is not None else 0),
                         "fit_stretch": (None if out.fitted_scale is None else
                                         [float(v) for v in out.fitted_scale[i]]),
-                        "fit_stretch_axes": (None if out.fitted_scale is None else
-                                             model.fit_scale_axes)})
+                        "fit_stretch_axes": _stretch_axes(model, out),
+                        "network_stretch": (None if out.network_scale is None else
+                                            [float(v) for v in out.network_scale[i]])})
     return results
+
+
+def _stretch_axes(model, out):
+    """The axes of the shape's stretch (pose.json's ``fit_stretch_axes``):
+    the fit's where it stretched, else the network's stretch head's."""
+    if out.fitted_scale is None:
+        return None
+    fitted = out.network_voxels is not None and model.cfg.fit_scale_lr > 0
+    return model.fit_scale_axes if fitted else model.stretch_head.axes
 
 
 # --------------------------------------------------------------------------- files
@@ -492,6 +504,7 @@ def prediction_of(result, predictor: Predictor, info, size_m=None, n_points=DEFA
         "fit_steps": result.get("fit_steps", 0),
         "fit_stretch": result.get("fit_stretch"),
         "fit_stretch_axes": result.get("fit_stretch_axes"),
+        "network_stretch": result.get("network_stretch"),
         "units": "m" if size_m else "normalised (longest side 1)",
         "size_m": float(size_m) if size_m else None,
         "n_vertices": int(len(verts)), "n_faces": int(len(faces)), "n_points": int(len(pts)),

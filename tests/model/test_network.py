@@ -427,3 +427,60 @@ def test_screened_azimuth_starts_fit_only_the_best_in_full():
     # 2 images x 5 starts screened for 5 steps, then the 2 best of each fitted in full
     assert calls == [(10, 5), (4, 60)]
     assert (M.rotation_error_deg(out.pose()["R"], truth) < 3.0).all()
+
+
+def _say_stretch(model, *scales):
+    """Make a fresh stretch head answer ``scales`` for every image (through its tanh bound)."""
+    b = network.STRETCH_BOUND
+    with torch.no_grad():
+        model.stretch_head.fc.bias.copy_(b * torch.atanh(torch.log(torch.tensor(scales)) / b))
+
+
+def test_the_stretch_head_starts_at_one_and_stretches_what_the_network_returns():
+    from s3d_model.fitting import stretch
+    ms = _cylinder(0.25, 0.3)
+    cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, stretch_head="width")
+    model = network.build_model(cfg, ms, (0.0, 40.0), 64, basis=np.zeros((1,) + ms.shape,
+                                                                            np.float32))
+    # it learns with the pose (stage 1 too), not with the frozen shape
+    assert {id(p) for p in model.stretch_head.parameters()} <= {id(p) for p in
+                                                                model.param_groups()["pose"]}
+    out = model.infer(_images(2))
+    assert torch.equal(out.voxels, model.meanshape.expand(2, -1, -1, -1))
+    assert torch.equal(out.network_scale, torch.ones(2, 3))
+    _say_stretch(model, 0.8, 1.5)   # width (x and z) 0.8, height 1.5
+    out = model.infer(_images(2))
+    torch.testing.assert_close(out.network_scale, torch.tensor([[0.8, 1.5, 0.8]] * 2))
+    log_s = torch.log(out.network_scale)
+    torch.testing.assert_close(out.voxels, stretch(model.meanshape.expand(2, -1, -1, -1), log_s))
+    with torch.no_grad():   # bounded: never past 3 times
+        model.stretch_head.fc.bias.copy_(torch.tensor([-50.0, 50.0]))
+    s = model.infer(_images(1)).network_scale
+    assert (s[0, 0] >= 1 / 3 - 1e-6) and (s[0, 1] <= 3 + 1e-6)
+
+
+def test_the_fit_starts_from_the_networks_stretch():
+    """A cylinder 1.5 times as tall as the mean shape's: the network's
+    stretch says so, and a fit that may not stretch (fit_scale_lr = 0)
+    keeps it; one that may, with its prior about the network's, stays near it."""
+    ms = _cylinder(0.25, 0.2)
+    truth = _cylinder(0.25, 0.3)
+    mask, K = _mask_of(truth, 30.0, 20.0)
+    for scale_lr in (0.0, 0.02):
+        cfg = ModelConfig(width=0.125, basis_size=1, free_residual=False, stretch_head="width",
+                          fit_steps=30, fit_lr=1e-6, fit_scale_lr=scale_lr,
+                          fit_scale_prior_width=10.0, fit_scale_axes="width")
+        model = network.build_model(cfg, ms, (0.0, 40.0), 64,
+                                    basis=np.zeros((1,) + ms.shape, np.float32))
+        _posed(model, [30.0, 30.0], [20.0, 20.0])
+        _say_stretch(model, 1.0, 1.5)
+        out = model.infer(_images(2), mask, K, 2.0, 32, 32)
+        torch.testing.assert_close(out.network_scale, torch.tensor([[1.0, 1.5, 1.0]] * 2))
+        def iou(v):
+            a, b = v > 0.5, truth > 0.5
+            return (a & b).sum() / (a | b).sum()
+        assert iou(out.voxels[0].numpy()) > 0.85 > iou(ms) + 0.15
+        if scale_lr == 0:
+            torch.testing.assert_close(out.fitted_scale, out.network_scale)
+        else:
+            torch.testing.assert_close(out.fitted_scale, out.network_scale, atol=0.05, rtol=0)

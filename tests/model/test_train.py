@@ -163,14 +163,17 @@ def test_user_mistakes_get_a_message_not_a_traceback(case, mug_dataset, tmp_path
     assert "Traceback" not in out
 
 
-@pytest.mark.parametrize("voxel_loss", ["bce", "iou"])
-def test_voxel_supervised_baseline_runs(mug_dataset, tmp_path, voxel_loss):
-    cfg = preset("smoke").replace(supervision="voxels", pose_steps=0, steps=4, val_every=4,
-                                  voxel_loss=voxel_loss)
+@pytest.mark.parametrize("voxel_loss, stretch_head", [("bce", "none"), ("iou", "none"),
+                                                       ("bce", "auto")])
+def test_voxel_supervised_baseline_runs(mug_dataset, tmp_path, voxel_loss, stretch_head):
+    cfg = preset("smoke")
+    cfg = cfg.replace(supervision="voxels", pose_steps=0, steps=4, val_every=4,
+                      voxel_loss=voxel_loss, model=cfg.model.replace(stretch_head=stretch_head))
     s = train(mug_dataset, tmp_path / "run", cfg, progress=False)
     lines = _metrics(tmp_path / "run")
     assert s["status"] == "finished" and "loss_voxels" in lines[0] and "loss_pose" in lines[0]
     assert lines[-1]["loss_voxels"] < lines[0]["loss_voxels"]
+    assert ("stretch_abs_log" in lines[-1]) == (stretch_head != "none")
 
 
 def test_init_fine_tunes_on_an_image_only_dataset(mug_dataset, image_only_dataset, tmp_path):
@@ -275,3 +278,54 @@ def test_voxel_term_iou_is_zero_on_the_truth_and_counts_thin_parts():
     assert rod_only("iou") > 0.9 and rod_only("bce") < 0.2
     assert float(voxel_term(blur, truth, "bce+iou")) == pytest.approx(
         float(voxel_term(blur, truth, "bce")) + float(voxel_term(blur, truth, "iou")), rel=1e-6)
+
+
+def test_the_stretch_head_learns_the_height_the_masks_show_in_stage_1():
+    """Masks of a cylinder 1.4 times as tall as the mean shape's, seen at the
+    true pose (``[data] pose = "true"``): stage-1 steps of the silhouette
+    loss (the shape frozen) teach the stretch head that height, the width
+    left as it is."""
+    import math
+
+    import numpy as np
+    import torch
+
+    from s3d_model import network
+    from s3d_model.config import preset
+    from s3d_model.losses import silhouette_loss
+    from s3d_model.projection import extrinsics, intrinsics, project_silhouette
+
+    g = (np.arange(32) + 0.5) / 32 - 0.5
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+
+    def cylinder(h):
+        return ((np.sqrt(x ** 2 + z ** 2) < 0.25) & (np.abs(y) < h)).astype(np.float32)
+    cfg = preset("smoke")
+    cfg = cfg.replace(stretch_prior=1e-3, lr_pose=0.05,
+                      model=cfg.model.replace(stretch_head="width", pose_hypotheses=1),
+                      data=cfg.data.replace(pose="true"))
+    model = network.build_model(cfg, cylinder(0.2), (0.0, 40.0), 64,
+                                basis=np.zeros((4, 32, 32, 32), np.float32))
+    az, el = torch.tensor([0.0, 50.0, 120.0, 200.0]), torch.tensor([10.0, 20.0, 30.0, 15.0])
+    R, t = extrinsics(az, el, 2.0)
+    K = intrinsics(16, 52.0).expand(4, 3, 3).clone()
+    mask = project_silhouette(torch.from_numpy(cylinder(0.28)).expand(4, -1, -1, -1), K, R, t,
+                              16, 32)
+    batch = {"rgb": torch.zeros(4, 64, 64, 3, dtype=torch.uint8), "mask": mask, "K": K,
+             "R": R, "azimuth": az, "elevation": el}
+    opt = torch.optim.Adam(model.param_groups()["pose"], lr=0.05)
+    for _ in range(60):
+        loss, parts = silhouette_loss(model, batch, cfg, 1, 2.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert "stretch_abs_log" in parts
+    s = model.infer(batch["rgb"]).network_scale
+    # where the loss is lowest among stretches of the mean shape, 0.05 apart
+    V = model.meanshape.expand(4, -1, -1, -1)
+    grid = [(w, h) for w in np.arange(0.8, 1.21, 0.05) for h in np.arange(1.0, 1.81, 0.05)]
+    best = min(grid, key=lambda wh: float(((project_silhouette(
+        V, K, R, t, 16, 32, scale=torch.tensor([[wh[0], wh[1], wh[0]]] * 4)) - mask) ** 2).mean()))
+    assert best[1] > 1.3   # the masks ask for a taller template
+    assert torch.allclose(s[:, 1], torch.tensor(best[1]).float(), atol=0.05), (s, best)
+    assert torch.allclose(s[:, 0], torch.tensor(best[0]).float(), atol=0.05), (s, best)
