@@ -111,6 +111,39 @@ def occupied_extent(grid) -> np.ndarray | None:
     return None if len(occ) == 0 else occ.max(0) - occ.min(0) + 1
 
 
+def align_extents(grids) -> np.ndarray:
+    """Voxel grids stretched to one proportion: each grid scaled about the
+    cube's centre along x, y and z (trilinear) so that the box around its
+    occupied cells has the median size over the grids along each axis.
+
+    grids: (M, N, N, N) bool, indexed [x, y, z] (objects centred in the
+    cube, as the pipeline normalises them).  Returns (M, N, N, N) float32 in
+    [0, 1]; an empty grid stays empty.  The mean of the result is a
+    template of the category's parts at its median proportions, which a
+    per-image stretch (``[model] stretch_head``) then fits to each object's
+    own: the plain mean of objects of many proportions is a blur that fits
+    none of them.
+    """
+    from scipy.ndimage import affine_transform  # only the aligned template needs it
+    g = np.asarray(grids, dtype=bool)
+    if g.ndim != 4:
+        raise ValueError(f"align_extents: grids are {g.shape}, not (M, N, N, N)")
+    extents = [occupied_extent(x) for x in g]
+    known = np.array([e for e in extents if e is not None], np.float64)
+    out = np.zeros(g.shape, np.float32)
+    if not len(known):
+        return out
+    target = np.median(known, 0)
+    centre = (g.shape[-1] - 1) / 2.0
+    for i, (grid, ext) in enumerate(zip(g, extents)):
+        if ext is None:
+            continue
+        inv = ext / target        # output cell o reads input cell centre + (o - centre) / s
+        out[i] = affine_transform(grid.astype(np.float32), inv, offset=centre - centre * inv,
+                                  order=1, mode="constant", cval=0.0)
+    return np.clip(out, 0.0, 1.0)
+
+
 def width_coupling(grids) -> float | None:
     """How far a category's depth follows its width, measured on its voxels.
 

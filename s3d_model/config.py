@@ -201,6 +201,13 @@ class ModelConfig(_Config):
     proportions can fit an object of others; the test-time fit's stretch
     starts from it (its prior then about the network's stretch).  Starts at
     s = 1.  ``none``: V is the network's unstretched."""
+    template: str = setting("mean", choices=("mean", "aligned"))
+    """The shape the network starts from and the basis is about: ``mean``,
+    the dataset's mean shape and the modes of the train split's voxels;
+    ``aligned``, both of those voxels each stretched to the median size of
+    their occupied box along x, y, z (:func:`s3d_data.meanshape.align_extents`),
+    a template of the parts at one proportion, which ``stretch_head`` (then
+    required) fits to each image's.  Kept in the run record."""
     mirror: bool = setting(False)
     """V is made symmetric about the category's mirror plane, V = (V + M V)/2
     (the plane x = 0 or z = 0 measured on the train split's voxels and
@@ -406,6 +413,10 @@ class TrainConfig(_Config):
         if m.shape_prior == "none" and m.basis_size:
             raise ConfigError('[model] basis_size needs shape_prior = "meanshape" (the basis '
                               "is about the mean shape)")
+        if m.template == "aligned" and m.stretch_head == "none":
+            raise ConfigError('[model] template = "aligned" needs stretch_head = "width", "xyz" '
+                              'or "auto" (the template has one proportion; the stretch gives '
+                              "each image its own)")
         if self.stretch_prior and m.stretch_head == "none":
             raise ConfigError('stretch_prior needs [model] stretch_head = "width" or "xyz"')
         if self.basis_prior and not m.basis_size:

@@ -61,7 +61,7 @@ from tqdm import tqdm
 
 from s3d_data.files import DeviceError, atomic_file, atomic_write_text, package_versions
 from s3d_data.files import resolve_device
-from s3d_data.meanshape import shape_basis, width_coupling
+from s3d_data.meanshape import align_extents, shape_basis, width_coupling
 
 from . import metrics as M
 from .config import TrainConfig, load_config
@@ -163,7 +163,8 @@ class RunData:
     train: ViewSet
     val: ViewSet | None
     meanshape: np.ndarray
-    """(N, N, N) float32: the dataset's, or the checkpoint's that the run continues."""
+    """(N, N, N) float32: the dataset's (the aligned template with ``[model]
+    template = "aligned"``), or the checkpoint's that the run continues."""
     camera: RunCamera
     basis: np.ndarray
     """(K, N, N, N) float32 shape basis (``[model] basis_size``; K = 0 without)."""
@@ -250,7 +251,14 @@ def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:
     if cfg.data.pose == "true" and not train_set.has_pose:
         raise TrainError(f'{info.path}: [data] pose = "true" needs a dataset with cameras; '
                          "this one has masks only")
-    basis, plane = _basis_and_plane(info, cfg, train_set, meanshape, source)
+    grids = train_set.voxels.numpy() if train_set.has_voxels else None
+    if source is None and cfg.model.template == "aligned":
+        if grids is None:
+            raise TrainError(f'{info.path}: [model] template = "aligned" needs the train '
+                             "split's voxels; this dataset has masks only")
+        grids = align_extents(grids)
+        meanshape = grids.mean(0).astype(np.float32)
+    basis, plane = _basis_and_plane(info, cfg, train_set, meanshape, source, grids)
     if source is not None:
         coupling = source["run"].width_coupling
     else:
@@ -258,10 +266,12 @@ def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:
     return RunData(info, train_set, val_set, meanshape, camera, basis, plane, coupling)
 
 
-def _basis_and_plane(info: DatasetInfo, cfg: TrainConfig, train_set: ViewSet, meanshape, source):
+def _basis_and_plane(info: DatasetInfo, cfg: TrainConfig, train_set: ViewSet, meanshape, source,
+                     grids):
     """(shape basis, mirror plane) of a run: the checkpoint's it continues or
-    starts from, else the basis of the train split's voxels and the plane of
-    the dataset's manifest."""
+    starts from, else the basis of the train split's voxels ``grids`` (M, N,
+    N, N; aligned with ``[model] template = "aligned"``) about ``meanshape``
+    and the plane of the dataset's manifest."""
     if source is not None:
         return source["run"].basis, source["run"].mirror_plane
     k = cfg.model.basis_size
@@ -274,7 +284,7 @@ def _basis_and_plane(info: DatasetInfo, cfg: TrainConfig, train_set: ViewSet, me
         if k > len(train_set.model_ids):
             raise TrainError(f"{info.path}: [model] basis_size = {k} but the train split has "
                              f"only {len(train_set.model_ids)} models")
-        basis = shape_basis(train_set.voxels.numpy(), meanshape, k)
+        basis = shape_basis(grids, meanshape, k)
     plane = info.mirror_plane
     if cfg.model.mirror and plane is None:
         why = ("records no mirror plane (render it again, or run `s3d-data meanshape` on it)"

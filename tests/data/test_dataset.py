@@ -179,6 +179,26 @@ def test_width_coupling_says_whether_depth_follows_width():
     assert width_coupling(boxes(w, np.full(40, 12))) is None   # a depth that never varies
 
 
+def test_aligned_grids_have_the_median_box_and_their_mean_is_sharp():
+    from s3d_data.meanshape import align_extents, occupied_extent
+    n = 32
+    g = (np.arange(n) + 0.5) / n - 0.5
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+
+    def cylinder(r, h):
+        return (np.sqrt(x ** 2 + z ** 2) < r) & (np.abs(y) < h)
+    grids = np.stack([cylinder(0.2, 0.2), cylinder(0.3, 0.3), cylinder(0.25, 0.45),
+                      np.zeros((n, n, n), bool)])
+    out = align_extents(grids)
+    assert out.shape == grids.shape and out.dtype == np.float32
+    # the median box of the three: 16 x 20 x 16 cells, each grid on it; the empty one stays
+    assert [occupied_extent(a > 0.5).tolist() for a in out[:3]] == [[16, 20, 16]] * 3
+    assert not out[3].any()
+    # the plain mean of the three is a blur; the aligned mean is nearly the one cylinder
+    plain, aligned = grids[:3].mean(0), out[:3].mean(0)
+    assert ((aligned > 0.1) & (aligned < 0.9)).sum() < 0.5 * ((plain > 0.1) & (plain < 0.9)).sum()
+
+
 def test_shape_basis_modes_have_unit_variance_coefficients():
     from s3d_data.meanshape import mean_shape, shape_basis
     rng = np.random.default_rng(0)

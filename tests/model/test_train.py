@@ -329,3 +329,20 @@ def test_the_stretch_head_learns_the_height_the_masks_show_in_stage_1():
     assert best[1] > 1.3   # the masks ask for a taller template
     assert torch.allclose(s[:, 1], torch.tensor(best[1]).float(), atol=0.05), (s, best)
     assert torch.allclose(s[:, 0], torch.tensor(best[0]).float(), atol=0.05), (s, best)
+
+
+def test_the_aligned_template_is_the_mean_of_the_train_voxels_at_one_proportion(mug_dataset,
+                                                                               tmp_path):
+    from s3d_data.meanshape import align_extents
+    from s3d_model.config import ConfigError
+    from s3d_model.data import dataset_info, load_views
+    cfg = preset("smoke")
+    with pytest.raises(ConfigError, match="stretch_head"):
+        cfg.replace(model=cfg.model.replace(template="aligned"))
+    cfg = cfg.replace(steps=2, pose_steps=1, val_every=2, checkpoint_every=2,
+                      model=cfg.model.replace(template="aligned", stretch_head="auto"))
+    train(mug_dataset, tmp_path / "run", cfg, progress=False)
+    record = load_checkpoint(tmp_path / "run")["run"]
+    grids = load_views(dataset_info(mug_dataset), "train", 1, 0).voxels.numpy()
+    np.testing.assert_allclose(record.meanshape, align_extents(grids).mean(0), atol=1e-6)
+    assert not np.allclose(record.meanshape, np.load(mug_dataset / "meanshape.npy"), atol=0.05)
