@@ -112,6 +112,11 @@ def test_example_configs_ship_with_the_package(name):
     assert load_config(config_path(name)) == preset(name)
     with pytest.raises(ConfigError, match="no example config"):
         config_path("gpu")
+    # and they name every key, so a user who copies one sees them all
+    import tomllib
+    with open(config_path(name), "rb") as f:
+        written = tomllib.load(f)
+    assert written == tomllib.loads(preset(name).to_toml(None))
 
 
 @pytest.mark.parametrize("key", ["model.pose_select_shape", "data.hypothesis_shape"])
