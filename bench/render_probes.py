@@ -170,24 +170,14 @@ def cpu(args):
 
 # --------------------------------------------------------------------------- depth-pass
 
-def _targets(store, key, n, side):
-    """``n`` framebuffers of side ``side`` (RGBA + depth renderbuffers), made once."""
-    from OpenGL import GL
-    fbs = store.setdefault(key, [])
-    while len(fbs) < n:
-        color, depth = GL.glGenRenderbuffers(2)
-        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, color)
-        GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_RGBA, side, side)
-        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, depth)
-        GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_DEPTH_COMPONENT24, side, side)
-        fb = GL.glGenFramebuffers(1)
-        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fb)
-        GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0,
-                                     GL.GL_RENDERBUFFER, color)
-        GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT,
-                                     GL.GL_RENDERBUFFER, depth)
-        fbs.append(fb)
-    return fbs[:n]
+def _targets(r, store, key, n, side):
+    """``n`` framebuffers of side ``side``, made once per ``key``: the
+    renderer's own ``_view_targets``, pointed at a list of this probe's."""
+    saved, r._targets = r._targets, store.setdefault(key, [])
+    try:
+        return r._view_targets(n, side)
+    finally:
+        r._targets = saved
 
 
 def _draw_two_passes(r, factor, store, mesh, K, Rs, ts, *, background, ambient, key_intensity,
@@ -232,7 +222,7 @@ def _draw_two_passes(r, factor, store, mesh, K, Rs, ts, *, background, ambient, 
                 program.set_uniform(f"directional_lights[{k}].intensity", it)
         GL.glClearColor(*scene.bg_color)
         n = len(Rs)
-        dt, ct = _targets(store, "depth", n, side), _targets(store, "color", n, cside)
+        dt, ct = _targets(r, store, "depth", n, side), _targets(r, store, "color", n, cside)
         GL.glViewport(0, 0, side, side)
         for i in range(n):
             V = np.linalg.inv(opengl_pose(Rs[i], ts[i]))
