@@ -163,6 +163,15 @@ class ModelConfig(_Config):
     steps, and only the ``fit_starts`` with the lowest objective then are
     fitted in full (``fit_steps``), so the azimuth starts cost this many
     steps each instead of a whole fit.  0 = every start fitted in full."""
+    fit_size: int = setting(0, 0, 256, kind=int)
+    """The test-time fit's silhouettes, pixels a side (the mask box-filtered
+    to it, at most the mask's own size): a finer silhouette sees a thin
+    handle or leg that the training's ``silhouette_size`` blurs into a
+    pixel.  0 = the run's ``silhouette_size``."""
+    fit_depth_samples: int = setting(0, 0, 256, kind=int)
+    """Samples per ray of the test-time fit's silhouettes (with
+    ``fit_size``, as many as its pixels keeps a sample per voxel a pixel
+    crosses).  0 = the run's ``depth_samples``."""
     fit_pose_lr: float = setting(0.0, 0.0, 45.0)
     """Adam's step size for the azimuth and elevation in the test-time fit,
     degrees: the chosen pose is refined with the shape (the elevation kept

@@ -314,7 +314,8 @@ class Subject:
 
 FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts",
             "fit_azimuth_starts", "fit_screen_steps", "fit_pose_lr",
-            "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes")
+            "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes",
+            "fit_size", "fit_depth_samples")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -962,6 +963,9 @@ def _fit_line(r) -> str:
                       r["fit_scale_prior"])
         pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
                  f"{prior:g} on the log scales)")
+    if r.get("fit_size") or r.get("fit_depth_samples"):
+        pose += (f", silhouettes at {r.get('fit_size') or 'the run’s'} px and "
+                 f"{r.get('fit_depth_samples') or 'the run’s'} samples a ray")
     return (f"- Test-time fit to each input's mask from the network's answer "
             f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
             f"{r['fit_prior']:g}{' per unit of mask area' if r.get('fit_per_area') else ''}"

@@ -429,6 +429,33 @@ def test_screened_azimuth_starts_fit_only_the_best_in_full():
     assert (M.rotation_error_deg(out.pose()["R"], truth) < 3.0).all()
 
 
+def test_the_fit_projects_at_its_own_size_the_choice_at_the_runs():
+    from s3d_model import fitting
+    shape = _asymmetric_shape()
+    mask, K = _mask_of(shape, 60.0, 25.0)   # 64-px masks
+    seen = {}
+    real_fit, real_err = fitting.fit_to_mask, network.silhouette_errors
+
+    def fit(*a, **k):
+        seen.setdefault("fit", set()).add((a[7], a[8]))   # size, depth_samples
+        return real_fit(*a, **k)
+
+    def err(*a, **k):
+        seen.setdefault("choice", set()).add((a[5], a[6]))
+        return real_err(*a, **k)
+    fitting.fit_to_mask, network.silhouette_errors = fit, err
+    try:
+        for fit_size, depth in ((0, 0), (64, 48), (128, 0)):
+            seen.clear()
+            model = _fit_model(shape, [60.0, 250.0], fit_size=fit_size, fit_depth_samples=depth)
+            model.infer(_images(2), mask, K, 2.0, 32, 32, choices=("silhouette",))
+            # a fit size past the mask's is the mask's; 0 is the run's own
+            assert seen["fit"] == {({0: 32, 64: 64, 128: 64}[fit_size], depth or 32)}
+            assert seen["choice"] == {(32, 32)}
+    finally:
+        fitting.fit_to_mask, network.silhouette_errors = real_fit, real_err
+
+
 def _say_stretch(model, *scales):
     """Make a fresh stretch head answer ``scales`` for every image (through its tanh bound)."""
     b = network.STRETCH_BOUND
