@@ -167,7 +167,8 @@ class ModelConfig(_Config):
     """The test-time fit's silhouettes, pixels a side (the mask box-filtered
     to it, at most the mask's own size): a finer silhouette sees a thin
     handle or leg that the training's ``silhouette_size`` blurs into a
-    pixel.  0 = the run's ``silhouette_size``."""
+    pixel.  It must divide the run's image size (``s3d-eval`` and
+    ``s3d-predict`` refuse another).  0 = the run's ``silhouette_size``."""
     fit_depth_samples: int = setting(0, 0, 256, kind=int)
     """Samples per ray of the test-time fit's silhouettes (with
     ``fit_size``, as many as its pixels keeps a sample per voxel a pixel

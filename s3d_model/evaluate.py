@@ -355,6 +355,13 @@ def override_test_time(model, record, run_dir, pose_select=None, fit=None):
         except ConfigError as e:
             raise EvalError(f"{option} {value} does not fit {run_dir}: {e}") from None
         model.cfg = cfg
+    size, H = model.cfg.fit_size, model.image_size
+    if 0 < size < H and H % size:   # the fit box-filters the masks to it
+        fits = ", ".join(str(d) for d in range(1, H + 1) if H % d == 0 and d >= 8)
+        raise EvalError(f"{run_dir}: the test-time fit's [model] fit_size = {size} does not "
+                        f"divide the run's {H}-px images (give one of {fits}, or 0 for the "
+                        f"run's silhouette size)" + (f" in {fit}" if fit not in (None, "none")
+                                                     else ""))
 
 
 def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,

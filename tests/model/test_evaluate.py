@@ -306,6 +306,13 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
                       "--fit", tmp_path / "nosuch.toml", "--device", "cpu", "--no-pictures")
     assert code == 2 and "nosuch.toml" in text and "Traceback" not in text
     assert not (tmp_path / "bad").exists()
+    # a fit size the images cannot be box-filtered to is one line too
+    odd = tmp_path / "fit48.toml"
+    odd.write_text('base = "smoke"\n[model]\nfit_size = 48\n')
+    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "odd",
+                      "--fit", odd, "--device", "cpu", "--no-pictures")
+    assert code == 2 and "fit_size = 48" in text and "Traceback" not in text
+    assert not (tmp_path / "odd").exists()
     # the run's own fit given by name is the run's own: its threshold is saved
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "own",
                       "--fit", "smoke", "--device", "cpu", "--no-pictures")
