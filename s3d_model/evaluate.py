@@ -61,7 +61,7 @@ from . import viz
 from .data import (DataError, ViewSet, batches, crop_views, dataset_info, load_views,
                    resolve_dataset_dir)
 from .network import S3DNet
-from .projection import extrinsics, project_silhouette
+from .projection import extrinsics, project_silhouette, silhouette_sizes
 from .run import CHECKPOINT, RunError, RunRecord, load_run, run_dir_of, save_threshold
 
 REPORT_FORMAT = "s3d-eval-report/1"
@@ -356,8 +356,8 @@ def override_test_time(model, record, run_dir, pose_select=None, fit=None):
             raise EvalError(f"{option} {value} does not fit {run_dir}: {e}") from None
         model.cfg = cfg
     size, H = model.cfg.fit_size, model.image_size
-    if 0 < size < H and H % size:   # the fit box-filters the masks to it
-        fits = ", ".join(str(d) for d in range(1, H + 1) if H % d == 0 and d >= 8)
+    if 0 < size < H and size not in silhouette_sizes(H):   # the fit box-filters the masks to it
+        fits = ", ".join(map(str, silhouette_sizes(H)))
         raise EvalError(f"{run_dir}: the test-time fit's [model] fit_size = {size} does not "
                         f"divide the run's {H}-px images (give one of {fits}, or 0 for the "
                         f"run's silhouette size)" + (f" in {fit}" if fit not in (None, "none")

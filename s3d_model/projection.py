@@ -67,6 +67,12 @@ def extrinsics(azimuth_deg, elevation_deg, distance):
     return R, t
 
 
+def silhouette_sizes(H: int) -> list[int]:
+    """The silhouette sizes (pixels a side, at least 8) an H-px mask can be
+    box-filtered to by :func:`at_silhouette_size`: H's divisors."""
+    return [d for d in range(8, H + 1) if H % d == 0]
+
+
 def at_silhouette_size(mask, K, size):
     """A mask and its camera as the silhouette loss compares them:
     ``mask`` (B, H, H) in [0, 1] box-filtered to (B, size, size) and K
