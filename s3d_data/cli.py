@@ -6,9 +6,12 @@ Exit status: 0 success, 1 some models rejected (the rest is complete),
 
 from __future__ import annotations
 
+import atexit
 import functools
 import itertools
+import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -293,5 +296,35 @@ def _echo_rejected(rejected):
         click.echo(f"rejected {who}{where}: {r['reason']}", err=True)
 
 
+def entry():
+    """The ``s3d-data`` command: :func:`main`, then out of the interpreter
+    without its teardown.  Freeing the modules of trimesh, scipy and numpy
+    one by one takes a few tenths of a second of every run
+    (docs/BENCHMARKS.md); the atexit handlers (temporary folders, the
+    worker processes, Ray) still run and the streams are flushed first.
+    Every file of a run is written whole and closed before its command
+    returns, so nothing is left to the teardown.  With a thread still
+    running (not a daemon) the exit is Python's own, which waits for it."""
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    if any(not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        sys.exit(code)
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):
+        print(code, file=sys.stderr)
+        code = 1
+    atexit._run_exitfuncs()   # what Python runs at exit before the teardown
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):   # a closed pipe: nothing left to tell
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    main()
+    entry()

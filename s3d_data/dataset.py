@@ -243,50 +243,56 @@ def render_dataset(spec: RenderSpec, out_dir, *, workers: int = 1, backend: str 
     stage_times = dict.fromkeys(STAGES, 0.0)
     rendered = rejected_now = 0
     backend_name = ""
-    if todo:
-        runner = make_executor(executor, spec, backend, workers, address)
-        flat = [ref for sl in todo for ref in sl.items]
-        bar = _progress(len(flat), spec.category, progress, initial=0)
-        results = runner.map(flat)
-        try:
-            for sl in todo:
-                batch = []
-                for _ in sl.items:
-                    res = next(results)
-                    batch.append(res)
-                    for k, v in res.times.items():
-                        stage_times[k] = stage_times.get(k, 0.0) + v
-                    bar.update(1)
-                t = time.perf_counter()
-                backend_name = runner.backend
-                _finish_slot(dataset_dir, spec, sl, batch, backend_name, runner.gl_renderer)
-                stage_times["write"] += time.perf_counter() - t
-                rendered += sum(r.error is None for r in batch)
-                rejected_now += sum(r.error is not None for r in batch)
-        finally:
-            bar.close()
-            results.close()
-    # Re-read for the slots other parts may have finished meanwhile; those
-    # already verified or just written here are not hashed again.
-    done = _read_records(dataset_dir, digest, verified=set(done) | {sl.name for sl in todo})
-    missing = [sl for sl in slots if sl.name not in done]
-    seconds = time.perf_counter() - start
-    if missing:
-        recs = [done[sl.name] for sl in mine if sl.name in done]
-        agg = _aggregate(recs)
+    # The workers stop as the last results come in and are waited for after
+    # the manifest, so their exit runs beside the closing step.
+    runner = make_executor(executor, spec, backend, workers, address) if todo else None
+    try:
+        if todo:
+            flat = [ref for sl in todo for ref in sl.items]
+            bar = _progress(len(flat), spec.category, progress, initial=0)
+            results = runner.map(flat)
+            try:
+                for sl in todo:
+                    batch = []
+                    for _ in sl.items:
+                        res = next(results)
+                        batch.append(res)
+                        for k, v in res.times.items():
+                            stage_times[k] = stage_times.get(k, 0.0) + v
+                        bar.update(1)
+                    t = time.perf_counter()
+                    backend_name = runner.backend
+                    _finish_slot(dataset_dir, spec, sl, batch, backend_name, runner.gl_renderer)
+                    stage_times["write"] += time.perf_counter() - t
+                    rendered += sum(r.error is None for r in batch)
+                    rejected_now += sum(r.error is not None for r in batch)
+            finally:
+                bar.close()
+                results.close()
+        # Re-read for the slots other parts may have finished meanwhile; those
+        # already verified or just written here are not hashed again.
+        done = _read_records(dataset_dir, digest, verified=set(done) | {sl.name for sl in todo})
+        missing = [sl for sl in slots if sl.name not in done]
+        seconds = time.perf_counter() - start
+        if missing:
+            recs = [done[sl.name] for sl in mine if sl.name in done]
+            agg = _aggregate(recs)
+            return RenderSummary(dataset_dir, rendered, rendered * spec.camera.n_views,
+                                 agg["rejected"], agg["flagged"], agg["median_iou"],
+                                 agg["median_coverage"], seconds, backend_name or _backend_of(recs),
+                                 skipped_models=skipped, complete=False, missing_slots=len(missing),
+                                 times=stage_times)
+        records = [done[sl.name] for sl in slots]
+        manifest = finalize(dataset_dir, records, spec.voxels.resolution,
+                            _render_fields(spec, records))
+        agreement = manifest["agreement"]
         return RenderSummary(dataset_dir, rendered, rendered * spec.camera.n_views,
-                             agg["rejected"], agg["flagged"], agg["median_iou"],
-                             agg["median_coverage"], seconds, backend_name or _backend_of(recs),
-                             skipped_models=skipped, complete=False, missing_slots=len(missing),
-                             times=stage_times)
-    records = [done[sl.name] for sl in slots]
-    manifest = finalize(dataset_dir, records, spec.voxels.resolution,
-                        _render_fields(spec, records))
-    agreement = manifest["agreement"]
-    return RenderSummary(dataset_dir, rendered, rendered * spec.camera.n_views,
-                         manifest["rejected"], manifest["flagged"], agreement["median_iou"],
-                         agreement["median_coverage"], seconds, manifest["backend"],
-                         skipped_models=skipped, times=stage_times)
+                             manifest["rejected"], manifest["flagged"], agreement["median_iou"],
+                             agreement["median_coverage"], seconds, manifest["backend"],
+                             skipped_models=skipped, times=stage_times)
+    finally:
+        if runner is not None:
+            runner.close()
 
 
 def _backend_of(records):

@@ -24,7 +24,8 @@ from collections import deque
 from multiprocessing.connection import wait
 
 from .pipeline import ModelResult, process_model, split_of
-from .render import Renderer, RenderError, backend_candidates, no_backend_error, resolve_backend
+from .render import (Renderer, RenderError, backend_candidates, no_backend_error,
+                     offscreen_process, resolve_backend)
 from .specs import spec_from_dict
 
 # Models handed out ahead of the oldest unfinished one, per worker: bounds the
@@ -47,6 +48,7 @@ def _worker_main(conn, spec_dict, backend):
     # Ctrl-C reaches the whole process group: the parent stops the run and
     # then these workers, which would otherwise each print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    offscreen_process()
     try:
         spec = spec_from_dict(spec_dict)
         renderer = Renderer(spec.image.size, spec.image.supersample, backend)
@@ -131,6 +133,7 @@ class LocalExecutor:
         self.candidates = backend_candidates(backend)
         self.backend = self.candidates[0] if len(self.candidates) == 1 else None
         self.gl_renderer = None
+        self._stopping = []   # workers told to stop, not yet waited for (close)
 
     def _start(self, spec_dict, count):
         """Workers on the first candidate backend that starts; raises
@@ -182,6 +185,7 @@ class LocalExecutor:
         workers = self._start(spec_dict, min(self.n, len(refs)))
         todo = deque(enumerate(refs))
         done, next_out = {}, 0
+        stopped = False
         try:
             while next_out < len(refs):
                 for w in workers:
@@ -210,18 +214,34 @@ class LocalExecutor:
                     elif w.task is not None and time.monotonic() - w.started > limit:
                         workers[workers.index(w)] = self._replace(
                             spec_dict, w, done, f"took longer than the time limit of {limit:g} s")
+                if not todo and not stopped and all(w.task is None for w in workers):
+                    # every result is in: the workers close their GL while the
+                    # last ones are written
+                    self._stop(workers)
+                    stopped = True
                 while next_out in done:
                     yield done.pop(next_out)
                     next_out += 1
         finally:
-            for w in workers:
-                try:
-                    w.conn.send(None)
-                except (OSError, ValueError):
-                    pass
-            for w in workers:
-                w.proc.join(2)
-                w.kill()
+            if not stopped:
+                self._stop(workers)
+
+    def _stop(self, workers):
+        for w in workers:
+            try:
+                w.conn.send(None)
+            except (OSError, ValueError):
+                pass
+        self._stopping += workers
+
+    def close(self):
+        """Wait for the workers :meth:`map` told to stop (2 s each, then
+        killed): called once the run's files are written, so that their
+        exit runs beside the writing."""
+        for w in self._stopping:
+            w.proc.join(2)
+            w.kill()
+        self._stopping = []
 
     def _replace(self, spec_dict, w, done, reason):
         if w.task is not None:
@@ -258,6 +278,7 @@ class RayExecutor:
             def __init__(self, spec_dict, backend):
                 # In the actor's own process: its GL platform before anything binds one.
                 os.environ["PYOPENGL_PLATFORM"] = backend
+                offscreen_process()
                 self.spec = spec_from_dict(spec_dict)
                 self.renderer = Renderer(self.spec.image.size, self.spec.image.supersample, backend)
 
@@ -319,6 +340,10 @@ class RayExecutor:
         finally:
             for a in actors:
                 ray.kill(a)
+
+    def close(self):
+        """Nothing to wait for: :meth:`map` has killed its actors (Ray
+        reaps them), and the cluster stays up for the next run."""
 
 
 def make_executor(kind: str, spec, backend: str, workers: int = 1, address: str | None = None):

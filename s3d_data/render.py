@@ -42,6 +42,27 @@ _PROBE = textwrap.dedent("""
 """)
 
 
+def offscreen_process() -> None:
+    """Say that this process renders offscreen only (a render worker):
+    pyrender, imported next, comes without its on-screen Viewer, which its
+    package imports with pyglet and imageio whether or not a window is ever
+    opened (about a tenth of a second of each worker's start on a CPU,
+    docs/BENCHMARKS.md, and pyglet's window libraries, which a headless
+    server may lack).  ``pyrender.Viewer`` then says why it is missing.
+    Only for processes s3d starts; with pyrender already imported, a no-op."""
+    if "pyrender" in sys.modules:
+        return
+    import types
+
+    class Viewer:
+        def __init__(self, *args, **kwargs):
+            raise RenderError("pyrender's Viewer is not loaded in an s3d render worker "
+                              "(offscreen only); open one in a process of your own")
+    viewer = types.ModuleType("pyrender.viewer", "Left out by s3d_data.render.offscreen_process.")
+    viewer.Viewer = Viewer
+    sys.modules.setdefault("pyrender.viewer", viewer)
+
+
 def probe_backend(backend: str, timeout: float = 120.0):
     """Try ``backend`` in a fresh process (a failed GL start can abort it).
 

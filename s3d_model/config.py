@@ -173,6 +173,13 @@ class ModelConfig(_Config):
     """Samples per ray of the test-time fit's silhouettes (with
     ``fit_size``, as many as its pixels keeps a sample per voxel a pixel
     crosses).  0 = the run's ``depth_samples``."""
+    fit_refine_steps: int = setting(0, 0, 1000, kind=int)
+    """With ``fit_size``: the screening and the ``fit_steps`` steps run at
+    the run's ``silhouette_size`` (and ``depth_samples``), and each kept
+    start then goes on this many steps at ``fit_size`` (and
+    ``fit_depth_samples``), the winner chosen by its objective there: the
+    fine silhouette's detail at a fraction of the cost of the whole fit at
+    ``fit_size``.  0 = the whole fit at ``fit_size``."""
     fit_pose_lr: float = setting(0.0, 0.0, 45.0)
     """Adam's step size for the azimuth and elevation in the test-time fit,
     degrees: the chosen pose is refined with the shape (the elevation kept
@@ -435,6 +442,9 @@ class TrainConfig(_Config):
             raise ConfigError(f"[model] fit_steps = {m.fit_steps} needs basis_size > 0 (the "
                               "test-time fit moves the basis coefficients); without a basis "
                               "set fit_steps = 0")
+        if m.fit_refine_steps and not (m.fit_size or m.fit_depth_samples):
+            raise ConfigError(f"[model] fit_refine_steps = {m.fit_refine_steps} needs fit_size "
+                              "or fit_depth_samples (the finer projection it refines at)")
         if 4 * 2 ** (len(m.decoder_channels) + 1) < 4 * m.residual_upsample:
             raise ConfigError(f"[model] residual_upsample = {m.residual_upsample} is coarser "
                               "than the decoder's first grid (4^3)")

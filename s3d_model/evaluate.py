@@ -61,7 +61,7 @@ from . import viz
 from .data import (DataError, ViewSet, batches, crop_views, dataset_info, load_views,
                    resolve_dataset_dir)
 from .network import S3DNet
-from .projection import extrinsics, project_silhouette, silhouette_sizes
+from .projection import extrinsics, fit_size_fits, project_silhouette, silhouette_sizes
 from .run import CHECKPOINT, RunError, RunRecord, load_run, run_dir_of, save_threshold
 
 REPORT_FORMAT = "s3d-eval-report/1"
@@ -315,7 +315,7 @@ class Subject:
 FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts",
             "fit_azimuth_starts", "fit_screen_steps", "fit_pose_lr",
             "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes",
-            "fit_size", "fit_depth_samples")
+            "fit_size", "fit_depth_samples", "fit_refine_steps")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -356,7 +356,7 @@ def override_test_time(model, record, run_dir, pose_select=None, fit=None):
             raise EvalError(f"{option} {value} does not fit {run_dir}: {e}") from None
         model.cfg = cfg
     size, H = model.cfg.fit_size, model.image_size
-    if 0 < size < H and size not in silhouette_sizes(H):   # the fit box-filters the masks to it
+    if not fit_size_fits(size, H):   # the fit box-filters the masks to it
         fits = ", ".join(map(str, silhouette_sizes(H)))
         raise EvalError(f"{run_dir}: the test-time fit's [model] fit_size = {size} does not "
                         f"divide the run's {H}-px images (give one of {fits}, or 0 for the "
@@ -971,8 +971,10 @@ def _fit_line(r) -> str:
         pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
                  f"{prior:g} on the log scales)")
     if r.get("fit_size") or r.get("fit_depth_samples"):
-        pose += (f", silhouettes at {r.get('fit_size') or 'the run’s'} px and "
-                 f"{r.get('fit_depth_samples') or 'the run’s'} samples a ray")
+        fine = (f"silhouettes at {r.get('fit_size') or 'the run’s'} px and "
+                f"{r.get('fit_depth_samples') or 'the run’s'} samples a ray")
+        pose += (f", then {r['fit_refine_steps']} steps more with {fine}"
+                 if r.get("fit_refine_steps") else f", {fine}")
     return (f"- Test-time fit to each input's mask from the network's answer "
             f"({r['fit_steps']} Adam steps, step size {r['fit_lr']:g}, prior "
             f"{r['fit_prior']:g}{' per unit of mask area' if r.get('fit_per_area') else ''}"

@@ -78,7 +78,7 @@ def scale_axes(setting: str, coupling: float | None) -> str:
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
                 steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None,
                 per_area=False, scale_lr=0.0, scale_prior=0.0, scale_axes="xyz",
-                scale_start=None):
+                scale_start=None, scale_init=None):
     """Basis coefficients (and a pose) fitted to each image's mask.
 
     compose: dV (B, N, N, N) -> V (B, N, N, N) in [0, 1] (the network's
@@ -100,7 +100,9 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     see stretches as its width does); scale_start: (B, 3) log scales the
     stretch starts from and its prior is about (the network's, ``[model]
     stretch_head``; with scale_lr = 0 V is stretched by them as they are),
-    or None: zeros.
+    or None: zeros; scale_init: (B, 3) log scales the stretch starts from
+    where it is not ``scale_start`` (an earlier fit's, which this one goes
+    on from; its prior still about ``scale_start``), or None.
 
     Returns (c (B, K), pose, loss (B,), log_scale (B, 3)): c float32; with
     ``pose_lr`` > 0 the fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)),
@@ -118,7 +120,8 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
         c = coefficients.detach().float().clone().requires_grad_(True)
         az = pose["azimuth"].detach().float().clone().requires_grad_(pose_lr > 0)
         el = pose["elevation"].detach().float().clone().requires_grad_(pose_lr > 0)
-        free, moved, log_scales = _log_scales(len(c), scale_axes, scale_lr, scale_start, c)
+        free, moved, log_scales = _log_scales(len(c), scale_axes, scale_lr, scale_start, c,
+                                              scale_init)
         stretched = scale_lr > 0 or scale_start is not None
         groups = [{"params": [c], "lr": lr}]
         if pose_lr > 0:
@@ -155,12 +158,18 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     return c.detach(), _pose(az, el, rotation_from_angles(az, el)), final, log_s.detach()
 
 
-def _log_scales(B, scale_axes, scale_lr, scale_start, like):
+def _log_scales(B, scale_axes, scale_lr, scale_start, like, scale_init=None):
     """The fit's stretch: (its free parameters (B, 3 or 2), moved() -> (B, 3)
     the fit's own part of the log scales, which its prior weighs,
-    log_scales() -> (B, 3) the log scales, scale_start plus that part)."""
-    free = like.new_zeros(B, 3 if scale_axes == "xyz" else 2).requires_grad_(scale_lr > 0)
+    log_scales() -> (B, 3) the log scales, scale_start plus that part);
+    with scale_init (B, 3), the free parameters start where the log scales
+    are scale_init."""
+    free = like.new_zeros(B, 3 if scale_axes == "xyz" else 2)
     start = None if scale_start is None else scale_start.detach().float()
+    if scale_init is not None:
+        part = scale_init.detach().float() - (0.0 if start is None else start)
+        free = part.clone() if scale_axes == "xyz" else part[:, :2].clone()
+    free.requires_grad_(scale_lr > 0)
 
     def moved():
         return free if scale_axes == "xyz" else free[:, [0, 1, 0]]
@@ -179,7 +188,8 @@ def _pose(az, el, R):
 def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, size,
                     depth_samples, steps, prior, lr, pose_lr=0.0, elevation_range=None,
                     base=None, per_area=False, scale_lr=0.0, scale_prior=0.0,
-                    scale_axes="xyz", screen_steps=0, keep=0, scale_start=None):
+                    scale_axes="xyz", screen_steps=0, keep=0, scale_start=None,
+                    refine_steps=0, refine_size=None, refine_depth_samples=None):
     """:func:`fit_to_mask` from S start poses per image, keeping for each
     image the start whose fit ends with the lowest objective.
 
@@ -189,7 +199,11 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
     is first fitted ``screen_steps`` steps and only the ``keep`` with the
     lowest objective then (in the order of ``starts`` among equals) are
     fitted in full from their start poses; scale_start (B, 3) or None as
-    :func:`fit_to_mask`'s.  Returns (c (B, K), pose (B,),
+    :func:`fit_to_mask`'s.  refine_steps, refine_size,
+    refine_depth_samples: with refine_steps > 0, every fitted start goes on
+    that many steps with silhouettes at refine_size pixels and
+    refine_depth_samples a ray (a finer projection than ``size``'s), and
+    the objective there chooses among them.  Returns (c (B, K), pose (B,),
     winner (B,) long index into S, log_scale (B, 3)); pose has ``cos``,
     ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3).  With S = 1
     this is :func:`fit_to_mask` from that start.
@@ -198,24 +212,30 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
     args = (prior, lr, pose_lr, elevation_range)
     rest = (per_area, scale_lr, scale_prior, scale_axes)
 
+    def rep(x, s):
+        return None if x is None else x.repeat_interleave(s, 0)
+
     def run(index, n_steps):
         """The fits of starts ``index`` (B, s) for ``n_steps``: flat (B * s) results."""
         s = index.shape[1]
         ar = torch.arange(B, device=index.device)[:, None]
         flat = {k: starts[k][ar, index].reshape(B * s, *starts[k].shape[2:])
                 for k in ("azimuth", "elevation", "R")}
-
-        def rep(x):
-            return None if x is None else x.repeat_interleave(s, 0)
-        return fit_to_mask(compose, basis, rep(coefficients), flat, rep(mask), rep(K), distance,
-                           size, depth_samples, n_steps, *args, rep(base), *rest,
-                           rep(scale_start))
+        return fit_to_mask(compose, basis, rep(coefficients, s), flat, rep(mask, s), rep(K, s),
+                           distance, size, depth_samples, n_steps, *args, rep(base, s), *rest,
+                           rep(scale_start, s))
 
     index = torch.arange(S, device=starts["azimuth"].device).expand(B, S)
     if screen_steps > 0 and 0 < keep < S:
         screened = run(index, screen_steps)[2].reshape(B, S)
         index = screened.argsort(dim=1, stable=True)[:, :keep].sort(1).values
     c, pose, final, log_s = run(index, steps)
+    if refine_steps > 0:
+        s = index.shape[1]
+        c, pose, final, log_s = fit_to_mask(
+            compose, basis, c, pose, rep(mask, s), rep(K, s), distance, refine_size,
+            refine_depth_samples, refine_steps, *args, rep(base, s), *rest,
+            rep(scale_start, s), log_s)
     best = final.reshape(B, index.shape[1]).argmin(1)
     pick = torch.arange(B, device=best.device) * index.shape[1] + best
     winner = index[torch.arange(B, device=best.device), best]

@@ -479,14 +479,17 @@ class S3DNet(nn.Module):
         if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
                 and distance is not None:
             starts = self._fit_starts(out, errors, V, mask, K, distance, size, depth_samples)
-            fit_size = min(cfg.fit_size or size, mask.shape[-1])
+            fine = (min(cfg.fit_size or size, mask.shape[-1]),
+                    cfg.fit_depth_samples or depth_samples)
+            # refined: the whole fit at the run's projection, then the fine one
+            first = (size, depth_samples) if cfg.fit_refine_steps else fine
             c, fitted, _, fit_log_s = fit_from_starts(
-                self.compose, self.basis, coeff, starts, mask, K, distance, fit_size,
-                cfg.fit_depth_samples or depth_samples,
+                self.compose, self.basis, coeff, starts, mask, K, distance, *first,
                 cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
                 base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior,
                 self.fit_scale_axes,
-                cfg.fit_screen_steps, cfg.fit_starts, log_s)
+                cfg.fit_screen_steps, cfg.fit_starts, log_s,
+                cfg.fit_refine_steps, *fine)
             out.network_voxels, out.network_pose = out.voxels, out.pose()
             out.residual = self._plus_basis(base, c)
             out.voxels = self.compose(out.residual).float()

@@ -73,6 +73,13 @@ def silhouette_sizes(H: int) -> list[int]:
     return [d for d in range(8, H + 1) if H % d == 0]
 
 
+def fit_size_fits(size: int, H: int) -> bool:
+    """Whether ``[model] fit_size`` = ``size`` can be used on H-px masks:
+    0 (the run's silhouette size), H or more (the mask's own, where the fit
+    clamps it), or one of :func:`silhouette_sizes`."""
+    return size <= 0 or size >= H or size in silhouette_sizes(H)
+
+
 def at_silhouette_size(mask, K, size):
     """A mask and its camera as the silhouette loss compares them:
     ``mask`` (B, H, H) in [0, 1] box-filtered to (B, size, size) and K

@@ -190,12 +190,15 @@ if __name__ == "__main__":
     import OpenGL.GL  # this process has bound a platform: workers must not inherit it
     dataset.render_dataset(resolve_spec(load_spec(sys.argv[1])), sys.argv[2], workers=2,
                            backend=sys.argv[3], progress=False)
+    import multiprocessing
+    assert not multiprocessing.active_children(), "a worker outlived render_dataset"
 """
 
 
 def test_render_from_a_process_with_gl_bound(tmp_path):
     """Workers started from the fork server (this process has GL bound) give
-    the bytes the command line's forked workers give."""
+    the bytes the command line's forked workers give, and none outlives the
+    call."""
     spec = small_spec(tmp_path, count=4, per_shard=2, seed=3)
     first = s3d_data("render", spec, "--out", tmp_path / "cli", "--workers", 2, "--quiet", check=0)
     backend = shards.read_manifest(tmp_path / "cli/mug")["backend"]
@@ -266,3 +269,20 @@ def test_augment_stretch_changes_proportions_as_drawn(dataset, tmp_path):
     assert np.ptp(np.log(np.stack(ratios)), axis=1).max() > 0.3
     assert stretch_factors(0, "x", 0.0).tolist() == [1.0, 1.0, 1.0]
     assert stretch_factors(1, "x", 0.5).tolist() != stretch_factors(0, "x", 0.5).tolist()
+
+
+def test_the_command_exits_with_its_status_after_the_exit_handlers(tmp_path):
+    """``s3d-data`` leaves without the interpreter's teardown
+    (:func:`s3d_data.cli.entry`): the atexit handlers still run, what it
+    printed is all there, and the exit status is the command's."""
+    flag = tmp_path / "ran"
+    code = (f"import atexit, sys; atexit.register(lambda: open({str(flag)!r}, 'w').write('ran')); "
+            "from s3d_data.cli import entry; sys.argv = ['s3d-data'] + sys.argv[1:]; entry()")
+    for args, status, says in ((["--version"], 0, "version"),
+                               (["render", str(tmp_path / "none.toml")], 2, "error: ")):
+        flag.unlink(missing_ok=True)
+        proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == status, proc.stderr
+        assert says in proc.stdout + proc.stderr
+        assert flag.read_text() == "ran"

@@ -145,3 +145,37 @@ def test_lights_fixed_to_the_object_tell_the_front_from_the_back(renderer):
     cam = renderer.render_images(cube, K, R[None], t[None], zfar=3.0)[0]
     obj = renderer.render_images(cube, K, R[None], t[None], zfar=3.0, light_frame="object")[0]
     np.testing.assert_array_equal(cam, obj)
+
+
+_OFFSCREEN = """
+import sys
+from s3d_data.render import RenderError, Renderer, choose_backend, offscreen_process
+from tests.conftest import box_mesh
+offscreen_process()
+r = Renderer(32, 2, choose_backend("auto"))
+from s3d_data import cameras
+K = cameras.intrinsics(32, 52.0)
+R, t = cameras.extrinsics(30.0, 20.0, 2.0)
+rgb, mask, depth = r.render_images(box_mesh((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3)), K, R[None], t[None])
+assert mask.sum() > 0
+import pyrender
+try:
+    pyrender.Viewer(None)
+except RenderError as e:
+    print("viewer:", e)
+print("pyglet" in sys.modules, "imageio" in sys.modules)
+"""
+
+
+@pytest.mark.gl
+def test_a_render_worker_renders_without_pyrenders_viewer():
+    """A worker (:func:`s3d_data.render.offscreen_process`) renders with
+    pyrender loaded without its Viewer, pyglet and imageio, and a Viewer
+    asked for there says why there is none."""
+    proc = subprocess.run([sys.executable, "-c", _OFFSCREEN], capture_output=True, text=True,
+                          timeout=300, cwd=HERE.parents[1])
+    if proc.returncode != 0 and "no offscreen GL backend" in proc.stderr:
+        skip_or_fail(proc.stderr.strip().splitlines()[-1])
+    assert proc.returncode == 0, proc.stderr
+    assert "viewer: pyrender's Viewer is not loaded" in proc.stdout
+    assert proc.stdout.strip().splitlines()[-1] == "False False"

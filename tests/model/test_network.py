@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from s3d_data import cameras
-from s3d_model.config import ModelConfig, preset
+from s3d_model.config import ConfigError, ModelConfig, TrainConfig, preset
 from s3d_model import network
 from s3d_model.network import CHOICES, decoder_resolution
 
@@ -404,20 +404,25 @@ def test_azimuth_starts_find_a_pose_no_hypothesis_has():
     assert (errors[0] > 90.0).all() and (errors[3] < 3.0).all(), errors
 
 
-def test_screened_azimuth_starts_fit_only_the_best_in_full():
+@pytest.mark.parametrize("refine, calls", [
+    ({}, [(10, 5, 32, 32), (4, 60, 32, 32)]),
+    # screened and fitted at the run's 32 px, then the 2 kept of each image 10 steps at 64
+    ({"fit_size": 64, "fit_refine_steps": 10},
+     [(10, 5, 32, 32), (4, 60, 32, 32), (4, 10, 64, 32)])])
+def test_screened_azimuth_starts_fit_only_the_best_in_full(refine, calls):
     from s3d_model import metrics as M
     from s3d_model import fitting
     from s3d_model.projection import rotation_from_angles
     shape = _asymmetric_shape()
-    mask, K = _mask_of(shape, 60.0, 25.0)
+    mask, K = _mask_of(shape, 60.0, 25.0)   # 64-px masks
     truth = rotation_from_angles(torch.full((2,), 60.0), torch.full((2,), 25.0))
     model = _fit_model(shape, [240.0, 250.0], fit_starts=2, fit_azimuth_starts=3,
-                       fit_screen_steps=5)
-    calls = []
+                       fit_screen_steps=5, **refine)
+    seen = []
     real = fitting.fit_to_mask
 
     def counted(*a, **k):
-        calls.append((a[3]["azimuth"].shape[0], a[9]))   # fits, steps
+        seen.append((a[3]["azimuth"].shape[0], a[9], a[7], a[8]))   # fits, steps, size, depth
         return real(*a, **k)
     fitting.fit_to_mask = counted
     try:
@@ -425,7 +430,7 @@ def test_screened_azimuth_starts_fit_only_the_best_in_full():
     finally:
         fitting.fit_to_mask = real
     # 2 images x 5 starts screened for 5 steps, then the 2 best of each fitted in full
-    assert calls == [(10, 5), (4, 60)]
+    assert seen == calls
     assert (M.rotation_error_deg(out.pose()["R"], truth) < 3.0).all()
 
 
@@ -454,6 +459,18 @@ def test_the_fit_projects_at_its_own_size_the_choice_at_the_runs():
             assert seen["choice"] == {(32, 32)}
     finally:
         fitting.fit_to_mask, network.silhouette_errors = real_fit, real_err
+
+
+def test_a_refined_fit_goes_on_from_the_fitted_stretch():
+    from s3d_model import fitting
+    # its prior still about the network's stretch
+    start = torch.tensor([[0.1, -0.2, 0.1]])
+    free, moved, log_scales = fitting._log_scales(1, "width", 0.02, start, start,
+                                                  torch.tensor([[0.3, 0.0, 0.3]]))
+    assert log_scales()[0].tolist() == pytest.approx([0.3, 0.0, 0.3])
+    assert moved()[0].tolist() == pytest.approx([0.2, 0.2, 0.2])
+    with pytest.raises(ConfigError, match="fit_refine_steps"):
+        TrainConfig(model=ModelConfig(fit_refine_steps=10)).check()
 
 
 def _say_stretch(model, *scales):
