@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import types
 
 import numpy as np
 import trimesh
@@ -52,7 +53,6 @@ def offscreen_process() -> None:
     Only for processes s3d starts; with pyrender already imported, a no-op."""
     if "pyrender" in sys.modules:
         return
-    import types
 
     class Viewer:
         def __init__(self, *args, **kwargs):

@@ -100,9 +100,8 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     see stretches as its width does); scale_start: (B, 3) log scales the
     stretch starts from and its prior is about (the network's, ``[model]
     stretch_head``; with scale_lr = 0 V is stretched by them as they are),
-    or None: zeros; scale_init: (B, 3) log scales the stretch starts from
-    where it is not ``scale_start`` (an earlier fit's, which this one goes
-    on from; its prior still about ``scale_start``), or None.
+    or None: zeros; scale_init: (B, 3) log scales to start from instead
+    (an earlier fit's, which this one goes on from), or None.
 
     Returns (c (B, K), pose, loss (B,), log_scale (B, 3)): c float32; with
     ``pose_lr`` > 0 the fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)),
