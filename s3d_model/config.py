@@ -164,11 +164,12 @@ class ModelConfig(_Config):
     fitted in full (``fit_steps``), so the azimuth starts cost this many
     steps each instead of a whole fit.  0 = every start fitted in full."""
     fit_size: int = setting(0, 0, 256, kind=int)
-    """The test-time fit's silhouettes, pixels a side (the mask box-filtered
-    to it, at most the mask's own size): a finer silhouette sees a thin
+    """The test-time fit's silhouettes, pixels a side, at most (the mask
+    box-filtered to the largest size at most this that divides it, so 64 is
+    64 on 64- and 128-px images, 48 on 96-px ones, and the mask's own past
+    it; the report's ``fit_px`` says which): a finer silhouette sees a thin
     handle or leg that the training's ``silhouette_size`` blurs into a
-    pixel.  It must divide the run's image size (``s3d-eval`` and
-    ``s3d-predict`` refuse another).  0 = the run's ``silhouette_size``."""
+    pixel.  0 = the run's ``silhouette_size``."""
     fit_depth_samples: int = setting(0, 0, 256, kind=int)
     """Samples per ray of the test-time fit's silhouettes (with
     ``fit_size``, as many as its pixels keeps a sample per voxel a pixel
@@ -503,7 +504,10 @@ PRESETS: dict[str, dict] = {
                   # depth follows its width, with a weaker prior ("The fit's axes
                   # per category")
                   "fit_scale_lr": 0.02, "fit_scale_prior": 1.0,
-                  "fit_scale_prior_width": 0.1, "fit_scale_axes": "auto"},
+                  "fit_scale_prior_width": 0.1, "fit_scale_axes": "auto",
+                  # then 30 steps more at the masks' 64 px, where a thin handle or
+                  # leg is more than a blur ("The fit at 32 px, then refined at 64")
+                  "fit_size": 64, "fit_refine_steps": 30},
         "data": {"batch_size": 32, "silhouette_size": 32, "depth_samples": 32,
                  "hypothesis_size": 32, "hypothesis_depth_samples": 16,
                  "val_views_per_instance": 2, "val_models": 64,

@@ -61,7 +61,7 @@ from . import viz
 from .data import (DataError, ViewSet, batches, crop_views, dataset_info, load_views,
                    resolve_dataset_dir)
 from .network import S3DNet
-from .projection import extrinsics, fit_size_fits, project_silhouette, silhouette_sizes
+from .projection import extrinsics, fit_silhouette_size, project_silhouette
 from .run import CHECKPOINT, RunError, RunRecord, load_run, run_dir_of, save_threshold
 
 REPORT_FORMAT = "s3d-eval-report/1"
@@ -355,13 +355,6 @@ def override_test_time(model, record, run_dir, pose_select=None, fit=None):
         except ConfigError as e:
             raise EvalError(f"{option} {value} does not fit {run_dir}: {e}") from None
         model.cfg = cfg
-    size, H = model.cfg.fit_size, model.image_size
-    if not fit_size_fits(size, H):   # the fit box-filters the masks to it
-        fits = ", ".join(map(str, silhouette_sizes(H)))
-        raise EvalError(f"{run_dir}: the test-time fit's [model] fit_size = {size} does not "
-                        f"divide the run's {H}-px images (give one of {fits}, or 0 for the "
-                        f"run's silhouette size)" + (f" in {fit}" if fit not in (None, "none")
-                                                     else ""))
 
 
 def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
@@ -494,6 +487,8 @@ def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
     first = _first_views(P)
     cfg = sub.model.cfg
     return {**fit_settings(cfg), "fit_source": source,
+            "fit_px": fit_silhouette_size(cfg.fit_size, sub.record.config.data.silhouette_size,
+                                          sub.model.image_size),
             "fit_scale_axes_used": sub.model.fit_scale_axes,
             "width_coupling": sub.model.width_coupling,
             "iou_network": float(np.mean(E.voxel_iou(P["occupancy_network"], gt, th))),
@@ -971,7 +966,7 @@ def _fit_line(r) -> str:
         pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
                  f"{prior:g} on the log scales)")
     if r.get("fit_size") or r.get("fit_depth_samples"):
-        fine = (f"silhouettes at {r.get('fit_size') or 'the run’s'} px and "
+        fine = (f"silhouettes at {r.get('fit_px') or r.get('fit_size') or 'the run’s'} px and "
                 f"{r.get('fit_depth_samples') or 'the run’s'} samples a ray")
         pose += (f", then {r['fit_refine_steps']} steps more with {fine}"
                  if r.get("fit_refine_steps") else f", {fine}")

@@ -33,8 +33,8 @@ import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
 from .fitting import fit_from_starts, scale_axes, stretch
-from .projection import (at_silhouette_size, camera_translation, project_silhouette,
-                         rotation_from_angles, rotation_from_cos_sin)
+from .projection import (at_silhouette_size, camera_translation, fit_silhouette_size,
+                         project_silhouette, rotation_from_angles, rotation_from_cos_sin)
 
 _SLOPE = 0.2
 _EPS = 0.01
@@ -479,7 +479,7 @@ class S3DNet(nn.Module):
         if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
                 and distance is not None:
             starts = self._fit_starts(out, errors, V, mask, K, distance, size, depth_samples)
-            fine = (min(cfg.fit_size or size, mask.shape[-1]),
+            fine = (fit_silhouette_size(cfg.fit_size, size, mask.shape[-1]),
                     cfg.fit_depth_samples or depth_samples)
             # refined: the whole fit at the run's projection, then the fine one
             first = (size, depth_samples) if cfg.fit_refine_steps else fine

@@ -73,11 +73,16 @@ def silhouette_sizes(H: int) -> list[int]:
     return [d for d in range(8, H + 1) if H % d == 0]
 
 
-def fit_size_fits(size: int, H: int) -> bool:
-    """Whether ``[model] fit_size`` = ``size`` can be used on H-px masks:
-    0 (the run's silhouette size), H or more (the mask's own, where the fit
-    clamps it), or one of :func:`silhouette_sizes`."""
-    return size <= 0 or size >= H or size in silhouette_sizes(H)
+def fit_silhouette_size(fit_size: int, run_size: int, H: int) -> int:
+    """The test-time fit's silhouettes, pixels a side, for ``[model]
+    fit_size`` on H-px masks: ``run_size`` (the run's silhouette size) for 0,
+    else the largest of :func:`silhouette_sizes` (H) at most ``fit_size``
+    (H itself where ``fit_size`` is H or more), so that one setting serves
+    every image size: 64 is 64 on 64- and 128-px masks, 48 on 96-px ones."""
+    if fit_size <= 0:
+        return run_size
+    sizes = silhouette_sizes(H)
+    return max((d for d in sizes if d <= fit_size), default=sizes[0])
 
 
 def at_silhouette_size(mask, K, size):

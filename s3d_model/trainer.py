@@ -69,7 +69,6 @@ from .data import (DataError, DatasetInfo, EpochSampler, ViewSet, crop_views, da
                    load_views, stretch_draw)
 from .losses import LOSSES
 from .network import build_model, decoder_resolution
-from .projection import fit_size_fits, silhouette_sizes
 from .run import CHECKPOINT, CHECKPOINT_FORMAT, CONFIG, METRICS, SUMMARY, RunCamera, RunError
 from .run import RunRecord, load_checkpoint
 from .validation import History, check_collapse, collapse_judged, validate, validation_picture
@@ -208,11 +207,6 @@ def _check_sizes(info: DatasetInfo, cfg: TrainConfig, meanshape):
     if info.image_size % cfg.data.silhouette_size:
         raise TrainError(f"[data] silhouette_size = {cfg.data.silhouette_size} does not divide "
                          f"the dataset's image size {info.image_size}")
-    if not fit_size_fits(cfg.model.fit_size, info.image_size):
-        raise TrainError(f"[model] fit_size = {cfg.model.fit_size} (the test-time fit's) does "
-                         f"not divide the dataset's image size {info.image_size}; give one of "
-                         f"{', '.join(map(str, silhouette_sizes(info.image_size)))}, or 0 for "
-                         "the run's silhouette size")
 
 
 def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:

@@ -274,7 +274,9 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     before = (smoke_run / "threshold.json").read_text() \
         if (smoke_run / "threshold.json").is_file() else None
     fit = tmp_path / "fit.toml"
-    fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\nfit_starts = 3\n')
+    # 48 does not divide the 64-px masks: the fit takes the largest size that does
+    fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\nfit_starts = 3\n'
+                   'fit_size = 48\n')
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "fit",
                       "--fit", fit, "--device", "cpu", "--no-pictures")
     assert code == 0, text
@@ -283,7 +285,9 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     assert rep["fit_steps"] == 5 and rep["fit_pose_lr"] == 0.5 and rep["fit_starts"] == 3
     assert rep["fit_source"] == f"--fit {fit}"
     assert 0.0 <= rep["iou_network"] <= 1.0 and 0.0 <= rep["spread_iou_network"] <= 1.0
-    assert "Test-time fit to each input's mask" in (tmp_path / "fit" / "report.md").read_text()
+    assert rep["fit_size"] == 48 and rep["fit_px"] == 32
+    md = (tmp_path / "fit" / "report.md").read_text()
+    assert "Test-time fit to each input's mask" in md and "silhouettes at 32 px" in md
     # smoke's "auto" axes, resolved by the run's own width coupling, said in both reports
     coupling = load_checkpoint(smoke_run / CHECKPOINT)["run"].width_coupling
     assert rep["fit_scale_axes"] == "auto" and rep["width_coupling"] == coupling
@@ -306,13 +310,6 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
                       "--fit", tmp_path / "nosuch.toml", "--device", "cpu", "--no-pictures")
     assert code == 2 and "nosuch.toml" in text and "Traceback" not in text
     assert not (tmp_path / "bad").exists()
-    # a fit size the images cannot be box-filtered to is one line too
-    odd = tmp_path / "fit48.toml"
-    odd.write_text('base = "smoke"\n[model]\nfit_size = 48\n')
-    code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "odd",
-                      "--fit", odd, "--device", "cpu", "--no-pictures")
-    assert code == 2 and "fit_size = 48" in text and "Traceback" not in text
-    assert not (tmp_path / "odd").exists()
     # the run's own fit given by name is the run's own: its threshold is saved
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "own",
                       "--fit", "smoke", "--device", "cpu", "--no-pictures")

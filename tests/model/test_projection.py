@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from s3d_data import cameras
-from s3d_model.projection import (extrinsics, intrinsics, pixel_rays, project_points,
-                                  project_silhouette, rotation_from_angles,
+from s3d_model.projection import (extrinsics, fit_silhouette_size, intrinsics, pixel_rays,
+                                  project_points, project_silhouette, rotation_from_angles,
                                   rotation_from_cos_sin, sample_occupancy, scale_intrinsics)
 
 K64 = cameras.intrinsics(64, 52.0)
@@ -213,3 +213,13 @@ def test_a_stretched_projection_is_the_projection_of_the_stretched_grid():
     plain = project_silhouette(V, K, R, t, 32, 64)
     assert (direct - resampled).abs().mean() < 0.01      # one interpolation fewer, that is all
     assert (direct - plain).abs().mean() > 0.03
+
+
+@pytest.mark.parametrize("fit_size, H, expect", [
+    (0, 64, 32),     # 0: the run's silhouette size
+    (64, 64, 64), (64, 128, 64),
+    (64, 96, 48),    # 64 does not divide 96: the largest size below it that does
+    (24, 64, 16), (256, 64, 64), (4, 64, 8)])
+def test_the_fit_size_is_the_finest_the_masks_allow(fit_size, H, expect):
+    size = fit_silhouette_size(fit_size, 32, H)
+    assert size == expect and H % size == 0

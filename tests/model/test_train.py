@@ -110,7 +110,7 @@ def test_resume_can_extend_the_run(mug_dataset, tmp_path):
 
 @pytest.mark.parametrize("case", ["missing", "not_dataset", "exists", "bad_key", "no_ckpt",
                                   "resume_other_config", "voxel_size", "no_meanshape",
-                                  "bad_init", "cuda", "fit_size"])
+                                  "bad_init", "cuda"])
 def test_user_mistakes_get_a_message_not_a_traceback(case, mug_dataset, tmp_path):
     out_dir = tmp_path / "run"
     args = [mug_dataset, "--out", out_dir, "--config", "smoke", "--quiet"]
@@ -147,11 +147,6 @@ def test_user_mistakes_get_a_message_not_a_traceback(case, mug_dataset, tmp_path
             (copy / "meanshape.npy").unlink()
             expect = "no meanshape.npy"
         args[0] = copy
-    elif case == "fit_size":
-        bad = tmp_path / "fit.toml"
-        bad.write_text('base = "smoke"\n[model]\nfit_size = 24\n')
-        args[4] = bad
-        expect = "[model] fit_size = 24 (the test-time fit's) does not divide"
     elif case == "bad_init":
         junk = tmp_path / "junk.pt"
         junk.write_bytes(b"not a checkpoint")
