@@ -22,6 +22,8 @@ render_args = $(if $(LIMIT),--limit $(LIMIT)) --workers $(WORKERS) --backend $(B
 DEMO_OUT ?= runs/demo
 DEMO_MODELS ?= 300
 DEMO_STEPS ?= 1500
+# one test and one val view a model: the fit is most of the evaluation's time
+DEMO_VIEWS ?= 1
 REPRO_OUT ?= runs/reproduce
 CATEGORIES ?= mug chair airplane
 CONFIG ?= cpu
@@ -62,7 +64,8 @@ test: install
 # built, 2 cores, as fast as the VM was; 14 min 18 s with the aspect jitter: docs/RESULTS.md).
 demo: install
 	$(BIN)/s3d-reproduce --out $(DEMO_OUT) --categories mug --methods selfsup --config cpu \
-		--limit $(DEMO_MODELS) --steps $(DEMO_STEPS) --workers $(WORKERS) --device $(DEVICE)
+		--limit $(DEMO_MODELS) --steps $(DEMO_STEPS) --views $(DEMO_VIEWS) --workers $(WORKERS) \
+		--device $(DEVICE)
 
 # The full protocol per category: dataset of the spec's size (LIMIT=n for
 # fewer), the self-supervised run, the 3D-supervised baseline, the mean-shape
