@@ -190,7 +190,7 @@ def eval_main(run_dirs, data, split, val_split, out, views, seed, size_m, thresh
                        views_per_instance=views, seed=seed, size_m=list(size_m) or None,
                        device=device, threshold=threshold, n_points=n_points,
                        pictures=not no_pictures, crop=crop, pose_select=pose_select,
-                       fit=fit, log=log)
+                       fit=fit, log=log, progress=not quiet)
     out_dir = out if out is not None else Path(run_dirs[0]) / "eval"
     for r in reports:
         mm = f", {r['hausdorff_mm']:.2f} mm" if r.get("hausdorff_mm") is not None else ""

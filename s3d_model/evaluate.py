@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from s3d_data.files import (DeviceError, atomic_write_npz, atomic_write_png, atomic_write_text,
                             resolve_device, staged_dir)
@@ -203,7 +204,8 @@ def _load_split(info, split, views_per_instance, seed, required=True):
 
 # --------------------------------------------------------------------------- inference
 
-def predict_viewset(model, views, device, batch_size, distance, size, depth_samples):
+def predict_viewset(model, views, device, batch_size, distance, size, depth_samples,
+                    bar=None):
     """The network's predictions for every view of a ViewSet (numpy), through
     :meth:`S3DNet.infer` with each view's mask and K (re-projection at
     ``size`` pixels, ``depth_samples`` per ray, camera ``distance``).
@@ -219,6 +221,7 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
     ``pose_select_shape``), with a student head ``R_student``; with poses also
     ``azimuth_gt``, ``elevation_gt``,
     ``R_gt``; with voxels ``gt_index`` (M,) into ``views.voxels``.
+    bar: a tqdm advanced by each batch's views, or None.
     """
     sil = "silhouette_meanshape" if model.cfg.pose_select_shape == "meanshape" else "silhouette"
     acc = {k: [] for k in ("occupancy", "occupancy_network", "azimuth", "elevation", "R",
@@ -231,6 +234,8 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
                               views.K[idx].to(device), distance, size, depth_samples,
                               choices=(sil,))
             chosen = out.pose()
+            if bar is not None:
+                bar.update(len(idx))
             acc["occupancy"].append(out.voxels.cpu().numpy().astype(np.float32))
             if out.network_voxels is not None:
                 acc["occupancy_network"].append(out.network_voxels.cpu().numpy()
@@ -428,13 +433,19 @@ def open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, 
                    fit_given=fit, crop_camera=camera)
 
 
-def predictions(sub: Subject, batch_size=64):
-    """Step 2: the network's predictions of the test and the val views."""
-    args = dict(distance=sub.distance, size=sub.record.silhouette_size,
-                depth_samples=sub.record.depth_samples)
-    P = predict_viewset(sub.model, sub.test, sub.device, batch_size, **args)
-    PV = predict_viewset(sub.model, sub.val, sub.device, batch_size, **args) \
-        if sub.val is not None else None
+def predictions(sub: Subject, batch_size=64, progress=False):
+    """Step 2: the network's predictions of the test and the val views
+    (``progress``: a bar over both, the test-time fit being most of an
+    evaluation's time)."""
+    n = len(sub.test) + (len(sub.val) if sub.val is not None else 0)
+    fitting = " and fit" if sub.model.cfg.fit_steps else ""
+    with tqdm(total=n, desc=f"s3d-eval: {sub.run_dir.name}: predict{fitting}", unit="view",
+              disable=not progress, leave=False) as bar:
+        args = dict(distance=sub.distance, size=sub.record.silhouette_size,
+                    depth_samples=sub.record.depth_samples, bar=bar)
+        P = predict_viewset(sub.model, sub.test, sub.device, batch_size, **args)
+        PV = predict_viewset(sub.model, sub.val, sub.device, batch_size, **args) \
+            if sub.val is not None else None
     return P, PV
 
 
@@ -698,7 +709,7 @@ def report_head(sub: Subject, P, PV, split, val_split, views_per_instance, seed)
 def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_instance=2,
                  seed=0, size_m=None, device="auto", threshold=None,
                  thresholds=E.DEFAULT_THRESHOLDS, n_points=E.DEFAULT_POINTS, batch_size=64,
-                 crop=False, pose_select=None, fit=None, log=None):
+                 crop=False, pose_select=None, fit=None, log=None, progress=False):
     """Evaluate one run; returns (report dict, predictions, val predictions or None, extras).
 
     The report (``report.json``) holds at least ``iou``, ``iou_threshold``,
@@ -715,12 +726,13 @@ def evaluate_run(run_dir, data_dir, *, split="test", val_split="val", views_per_
       file, its ``[model] fit_*`` keys) or ``"none"``, instead of the run's
       (recorded as ``fit_source``; the network's own answer beside, as
       ``iou_network`` and ``pose_median_deg_network``).
+    progress: a progress bar over the views' predictions (stderr).
     """
     log = log or (lambda msg: None)
     t0 = time.time()
     sub = open_subject(run_dir, data_dir, split, val_split, views_per_instance, seed, threshold,
                        device, log, crop, pose_select, fit)
-    P, PV = predictions(sub, batch_size)
+    P, PV = predictions(sub, batch_size, progress)
     shape = shape_numbers(sub, P, PV, threshold, thresholds, val_split)
     pose, el_range = pose_numbers(sub, P, PV, split, val_split)
     log(f"s3d-eval: {run_dir}: surface distances of {len(P['iou'])} views")
@@ -1120,13 +1132,14 @@ def _write_all(stage, results, single, split, pictures):
 def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val",
              views_per_instance=2, seed=0, size_m=None, device="auto", threshold=None,
              n_points=E.DEFAULT_POINTS, pictures=True, crop=False, pose_select=None,
-             fit=None, log=None):
+             fit=None, log=None, progress=False):
     """Evaluate runs and write the report(s); returns the list of reports.
 
     data_dirs: one dataset (or a directory of datasets, chosen by each run's
     category) for all runs, or one per run.  size_m: one value or one per
     run (object's longest side in metres, for millimetres).
     out_dir: REPORT_DIR (default ``RUN_DIR/eval`` for a single run).
+    progress: a progress bar per run over its views' predictions.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
     run_dirs = [Path(p) for p in run_dirs]
@@ -1155,7 +1168,7 @@ def evaluate(run_dirs, data_dirs, out_dir=None, *, split="test", val_split="val"
         report, P, PV, extras = evaluate_run(
             run, data, split=split, val_split=val_split, views_per_instance=views_per_instance,
             seed=seed, size_m=size, device=device, threshold=threshold, n_points=n_points,
-            crop=crop, pose_select=pose_select, fit=fit, log=log)
+            crop=crop, pose_select=pose_select, fit=fit, log=log, progress=progress)
         report["label"] = label
         results.append((report, P, PV, extras))
     single = len(results) == 1

@@ -266,7 +266,7 @@ def reproduce(out, categories=("mug", "chair", "airplane"), *, config="cpu",
     log(f"s3d-reproduce: evaluating {len(runs)} run(s) -> {out / 'eval'}")
     t = time.time()
     reports = evaluate(runs, [out / "data"], out / "eval", views_per_instance=views_per_instance,
-                       device=device, pictures=pictures, log=log)
+                       device=device, pictures=pictures, log=log, progress=progress)
     times.add("eval", time.time() - t)
     text = results_markdown(reports, times.get(), machine_line())
     path = out / "results.md"

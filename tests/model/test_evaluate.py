@@ -281,6 +281,7 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
                       "--fit", fit, "--device", "cpu", "--no-pictures")
     assert code == 0, text
     assert "the network alone, before the fit to the mask" in text
+    assert f"s3d-eval: {smoke_run.name}: predict and fit" in text   # minutes on real sets: a bar
     rep = json.loads((tmp_path / "fit" / "report.json").read_text())
     assert rep["fit_steps"] == 5 and rep["fit_pose_lr"] == 0.5 and rep["fit_starts"] == 3
     assert rep["fit_source"] == f"--fit {fit}"
@@ -300,9 +301,10 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     assert after == before
     # the network's answer is what an evaluation without the fit reports
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "plain",
-                      "--fit", "none", "--device", "cpu", "--no-pictures")
+                      "--fit", "none", "--device", "cpu", "--no-pictures", "--quiet")
     plain = json.loads((tmp_path / "plain" / "report.json").read_text())
     assert code == 0 and plain["fit_steps"] == 0 and "iou_network" not in plain
+    assert "s3d-eval:" not in text   # --quiet: no bar
     assert rep["iou_network"] == pytest.approx(plain["iou"], abs=1e-9)
     assert rep["pose_median_deg_network"] == pytest.approx(plain["pose_median_deg"], abs=1e-9)
     # a config that cannot be read is one line, no report
