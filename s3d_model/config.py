@@ -487,7 +487,11 @@ PRESETS: dict[str, dict] = {
         "name": "cpu", "steps": 2500, "pose_steps": 1000, "log_every": 10, "val_every": 250,
         "checkpoint_every": 250, "lr_encoder": 1e-3, "lr_pose": 1e-3, "lr_decoder": 1e-3,
         "stage2_encoder_lr_scale": 0.1, "residual_l2": 0.0, "basis_prior": 1e-3,
+        # a per-image stretch of the template learnt with the pose, the fit's
+        # start ("A per-image stretch learnt with the pose")
+        "stretch_prior": 0.01,
         "model": {"width": 0.25, "pose_hypotheses": 8, "residual_bound": 0.0,
+                  "stretch_head": "auto",
                   "basis_size": 32, "free_residual": False, "pose_select": "silhouette",
                   # fit shape and pose to the input's mask at test time, from the
                   # 3 best hypotheses, the L2 per unit of mask area (docs/TRAINING.md,
