@@ -61,8 +61,8 @@ test: install
 # The main job at small scale: 300 procedural mugs, their mean shape, the cpu
 # config trained for 1500 steps (600 pose-first), the evaluation; prints the tables and where
 # the pictures are (9 min 51 s to 14 min 35 s measured on fresh clones with their .venv
-# built, 2 cores, as fast as the VM was; 14 min 17 s with the fit refined at 64 px, one
-# view a model, on a slow night: docs/RESULTS.md).
+# built, 2 cores, as fast as the VM was; 14 min 00 s with the stretch head and the fit
+# refined at 64 px, one view a model, on a slow night: docs/RESULTS.md).
 demo: install
 	$(BIN)/s3d-reproduce --out $(DEMO_OUT) --categories mug --methods selfsup --config cpu \
 		--limit $(DEMO_MODELS) --steps $(DEMO_STEPS) --views $(DEMO_VIEWS) --workers $(WORKERS) \
