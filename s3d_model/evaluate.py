@@ -498,7 +498,7 @@ def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
     first = _first_views(P)
     cfg = sub.model.cfg
     return {**fit_settings(cfg), "fit_source": source,
-            "fit_px": fit_silhouette_size(cfg.fit_size, sub.record.config.data.silhouette_size,
+            "fit_px": fit_silhouette_size(cfg.fit_size, sub.record.silhouette_size,
                                           sub.model.image_size),
             "fit_scale_axes_used": sub.model.fit_scale_axes,
             "width_coupling": sub.model.width_coupling,
