@@ -9,7 +9,8 @@ mesh library):
 - datasets: :func:`render_dataset`, :func:`merge_parts`, :func:`build_images`
   (photographs, Pix3D), :func:`meanshape_dataset`, :func:`meanshape_surface`;
 - a category's statistics from its voxels: :func:`shape_basis` (modes about
-  the mean shape), :func:`width_coupling` (how far depth follows width), :func:`occupied_extent`,
+  the mean shape), :func:`width_coupling` (how far depth follows width),
+  :func:`front_side_iou` (how alike the front and the side look), :func:`occupied_extent`,
   :func:`align_extents` (grids stretched to the median proportions);
 - photos: :func:`crop_object` (the one crop of ``s3d-data images`` and ``s3d-predict``);
 - reading: :func:`iter_views`, :func:`iter_samples`, :func:`read_manifest`,
@@ -33,6 +34,7 @@ _EXPORTS = {
     "render_dataset": "dataset", "merge_parts": "dataset", "RenderSummary": "dataset",
     "build_images": "images", "crop_object": "crop", "meanshape_dataset": "meanshape",
     "meanshape_surface": "meanshape", "shape_basis": "meanshape", "width_coupling": "meanshape",
+    "front_side_iou": "meanshape",
     "occupied_extent": "meanshape", "align_extents": "meanshape",
     "iter_views": "shards", "iter_samples": "shards", "read_manifest": "shards",
     "DatasetError": "shards",

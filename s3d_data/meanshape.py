@@ -169,6 +169,33 @@ def width_coupling(grids) -> float | None:
     return round(float(np.corrcoef(L[:, 0], L[:, 1])[0, 1]), 4)
 
 
+def front_side_iou(grids) -> float | None:
+    """How alike a category looks from the front and from the side,
+    measured on its voxels.
+
+    grids: (M, N, N, N) bool (the train split's voxels), indexed [x, y, z]
+    (CONVENTIONS: y up, front -z).  For each non-empty grid, the IoU of its
+    silhouette seen along z (the [x, y] outline) with its silhouette seen
+    along x (the [z, y] outline); the mean over the grids, in [0, 1]: near 1
+    where the side shows what the front does (a mug's round body: one view
+    cannot tell its depth from its width), low where it shows other parts
+    (a chair's seat and legs, an airplane's length).  None without a
+    non-empty grid.
+    """
+    g = np.asarray(grids, dtype=bool)
+    if g.ndim != 4:
+        raise ValueError(f"front_side_iou: grids are {g.shape}, not (M, N, N, N)")
+    g = g[g.any(axis=(1, 2, 3))]
+    if not len(g):
+        return None
+    front = g.any(axis=3)                         # (M, x, y)
+    side = g.any(axis=1)                          # (M, y, z) -> compared as (M, z, y)
+    side = side.transpose(0, 2, 1)
+    inter = (front & side).sum(axis=(1, 2))
+    union = (front | side).sum(axis=(1, 2))
+    return round(float(np.mean(inter / union)), 4)
+
+
 def occupancy_surface(grid, level=0.5):
     """Marching-cubes surface of an occupancy grid in the object frame.
 

@@ -200,20 +200,27 @@ class ModelConfig(_Config):
     """The same weight where x and z are tied (``fit_scale_axes`` ``width``,
     or ``auto`` resolved to it): the depth then follows the width the
     silhouette shows, so a weaker prior lets the stretch go as far as the
-    mask asks (a glass-like mug's 0.4 of the mean mug's width)."""
+    mask asks (a glass-like mug's 0.4 of the mean mug's width).  Also where
+    ``auto`` frees x and z in a category whose depth follows its width (a
+    chair; :func:`s3d_model.fitting.scale_prior`): ``fit_scale_prior`` would
+    hold a bench at a catalogue chair's proportions."""
     fit_scale_axes: str = setting("xyz", choices=("xyz", "width", "auto"))
     """The stretch of ``fit_scale_lr``: ``xyz``, a scale per axis; ``width``,
     one scale for x and z and one for y (height), so that the depth one
     silhouette cannot see stretches as its width does; ``auto``, ``width``
     where the run's category has its depth follow its width (the run
     record's ``width_coupling``, measured on the train split's voxels, at
-    least :data:`s3d_model.fitting.WIDTH_COUPLING_MIN`), else ``xyz``."""
+    least :data:`s3d_model.fitting.WIDTH_COUPLING_MIN`) and looks alike from
+    the front and the side (its ``front_side_iou``, at least
+    :data:`s3d_model.fitting.FRONT_SIDE_MIN`; a run recorded before it was
+    measured reads the coupling alone), else ``xyz``."""
     stretch_head: str = setting("none", choices=("none", "width", "xyz", "auto"))
     """A head of the code that predicts, per image, a stretch s of V about
     the cube's centre along its axes (:func:`s3d_model.fitting.stretch`,
     log s bounded to +-log 3 by a tanh): ``width``, one scale for x and z
-    and one for y; ``xyz``, one per axis; ``auto``, as ``fit_scale_axes``
-    resolves it for the run's category.  It learns with the pose, in
+    and one for y; ``xyz``, one per axis; ``auto``, ``width`` where the
+    run's category's width coupling reaches
+    :data:`s3d_model.fitting.WIDTH_COUPLING_MIN`, else ``xyz``.  It learns with the pose, in
     stage 1 too, where the hypotheses are then scored with the mean shape
     stretched as the image asks, so that a template of the catalogue's
     proportions can fit an object of others; the test-time fit's stretch

@@ -501,7 +501,9 @@ def _network_numbers(sub: Subject, P, PV, threshold, thresholds) -> dict:
             "fit_px": fit_silhouette_size(cfg.fit_size, sub.record.silhouette_size,
                                           sub.model.image_size),
             "fit_scale_axes_used": sub.model.fit_scale_axes,
+            "fit_scale_prior_used": sub.model.fit_scale_prior,
             "width_coupling": sub.model.width_coupling,
+            "front_side_iou": sub.model.front_side_iou,
             "iou_network": float(np.mean(E.voxel_iou(P["occupancy_network"], gt, th))),
             "iou_network_threshold": float(th),
             "spread_iou_network": E.shape_spread(P["occupancy_network"][first] > th)}
@@ -830,7 +832,11 @@ def _mean_of(values):
 def _method(r):
     sup = {"silhouette": "silhouettes", "voxels": "3D supervision"}.get(r["run"]["supervision"],
                                                                          r["run"]["supervision"])
-    fit = f", fitted to the mask ({r['fit_steps']} steps)" if r.get("fit_steps") else ""
+    fit = ""
+    if r.get("fit_steps"):
+        more = (f", {r['fit_refine_steps']} more at {r.get('fit_px') or r.get('fit_size')} px"
+                if r.get("fit_refine_steps") else "")
+        fit = f", fitted to the mask ({r['fit_steps']} steps{more})"
     return f"{r.get('label', Path(r['run']['dir']).name)} ({sup}, {r['run']['config_name']}, " \
            f"step {r['run']['step']}{fit})"
 
@@ -970,11 +976,12 @@ def _fit_line(r) -> str:
         axes = ("along each axis" if used == "xyz" else
                 "in width (x and z together) and height")
         if r.get("fit_scale_axes") == "auto":
-            wc = r.get("width_coupling")
+            wc, fs = r.get("width_coupling"), r.get("front_side_iou")
             axes += (f" (auto: the category's width coupling "
-                     f"{'unmeasured' if wc is None else format(wc, '.2f')})")
-        prior = r.get("fit_scale_prior_width" if used == "width" else "fit_scale_prior",
-                      r["fit_scale_prior"])
+                     f"{'unmeasured' if wc is None else format(wc, '.2f')}"
+                     + ("" if fs is None else f", front/side IoU {fs:.2f}") + ")")
+        prior = r.get("fit_scale_prior_used", r.get(
+            "fit_scale_prior_width" if used == "width" else "fit_scale_prior", r["fit_scale_prior"]))
         pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
                  f"{prior:g} on the log scales)")
     if r.get("fit_size") or r.get("fit_depth_samples"):
@@ -1061,7 +1068,9 @@ def details_markdown(r):
 
 def report_markdown(reports, title=None):
     L = [f"# {title or 's3d-eval report'}", ""]
-    L.append("Protocol: two views per instance (seeded); the voxel threshold of every method is "
+    views = sorted({r.get("views_per_instance", 2) for r in reports})
+    L.append(f"Protocol: {' or '.join(map(str, views))} test "
+             f"view{'s' if views != [1] else ''} per instance (seeded); the voxel threshold of every method is "
              "the best of a sweep on val, applied unchanged to the reported split; pose error "
              "arccos((tr(R_pred^T R_gt) − 1)/2); Acc π/6 = share under 30°; mean shape = the "
              "train split's mean grid.")

@@ -63,16 +63,45 @@ train split, the run record's ``width_coupling``) reaches this: mugs 0.87,
 chairs 0.78, airplanes -0.38 on the 600-model catalogue (docs/TRAINING.md)."""
 
 
-def scale_axes(setting: str, coupling: float | None) -> str:
-    """The stretch the test-time fit makes, ``"xyz"`` or ``"width"``, for
-    ``[model] fit_scale_axes`` = ``setting`` and a run whose category's
-    width coupling is ``coupling`` (None: not measured, e.g. a dataset with
-    masks only): ``"auto"`` is ``"width"`` where the coupling reaches
-    :data:`WIDTH_COUPLING_MIN` (depth follows width in that category, so
-    the depth one silhouette cannot see should too), else ``"xyz"``."""
+FRONT_SIDE_MIN = 0.6
+"""... and where the category looks alike from the front and the side
+(:func:`s3d_data.meanshape.front_side_iou` of its train split, the run
+record's ``front_side_iou``) reaches this: mugs 0.76, chairs 0.40,
+airplanes 0.43 on the 600-model catalogue.  Where the side shows other
+parts than the front (a chair's seat, legs and back), one view shows the
+depth apart from the width, and the fit's x and z stay free: a bench wider
+than any catalogue chair is then not made as deep as it is wide
+(docs/TRAINING.md, "The fit's x and z free for chairs")."""
+
+
+def scale_axes(setting: str, coupling: float | None, front_side: float | None = None) -> str:
+    """The stretch ``"xyz"`` or ``"width"`` of ``setting`` (``[model]
+    fit_scale_axes`` or ``stretch_head``) for a run whose category's width
+    coupling is ``coupling`` and front/side IoU ``front_side`` (None: not
+    measured, e.g. a dataset with masks only, or a run recorded before it
+    was): ``"auto"`` is ``"width"`` where the coupling reaches
+    :data:`WIDTH_COUPLING_MIN` (depth follows width in that category) and
+    the front/side IoU, where given, reaches :data:`FRONT_SIDE_MIN` (one
+    view cannot tell depth from width, so the depth it cannot see follows
+    the width it does), else ``"xyz"``."""
     if setting != "auto":
         return setting
-    return "width" if coupling is not None and coupling >= WIDTH_COUPLING_MIN else "xyz"
+    tied = (coupling is not None and coupling >= WIDTH_COUPLING_MIN
+            and (front_side is None or front_side >= FRONT_SIDE_MIN))
+    return "width" if tied else "xyz"
+
+
+def scale_prior(setting: str, coupling: float | None, front_side: float | None,
+                prior: float, prior_width: float) -> float:
+    """The weight of the fit's stretch prior for ``[model] fit_scale_axes``
+    = ``setting`` (``fit_scale_prior`` = ``prior``, ``fit_scale_prior_width``
+    = ``prior_width``): ``prior_width`` where x and z are tied, and where
+    ``auto`` frees them in a category whose depth follows its width (a
+    chair: the strong ``xyz`` prior would hold a bench at the catalogue's
+    depth and width, docs/TRAINING.md); else ``prior`` (an airplane)."""
+    coupled = setting == "auto" and coupling is not None and coupling >= WIDTH_COUPLING_MIN
+    tied = scale_axes(setting, coupling, front_side) == "width"
+    return prior_width if tied or coupled else prior
 
 
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,

@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .fitting import fit_from_starts, scale_axes, stretch
+from .fitting import fit_from_starts, scale_axes, scale_prior, stretch
 from .projection import (at_silhouette_size, camera_translation, fit_silhouette_size,
                          project_silhouette, rotation_from_angles, rotation_from_cos_sin)
 
@@ -274,12 +274,16 @@ class S3DNet(nn.Module):
     side; ``basis`` (K, N, N, N) the shape basis of ``[model] basis_size``;
     ``mirror_plane`` (``"x"``, ``"z"``) the category's plane for ``[model]
     mirror``; ``width_coupling`` how far its depth follows its width
-    (:func:`s3d_data.meanshape.width_coupling`, or None), which ``[model]
-    fit_scale_axes = "auto"`` reads.  The mean shape, basis and range are buffers, not saved with
+    (:func:`s3d_data.meanshape.width_coupling`, or None) and
+    ``front_side_iou`` how alike it looks from the front and the side
+    (:func:`s3d_data.meanshape.front_side_iou`, or None), which ``[model]
+    fit_scale_axes = "auto"`` reads (``stretch_head = "auto"`` the coupling
+    alone: a head with x and z apart does not learn them apart,
+    docs/TRAINING.md).  The mean shape, basis and range are buffers, not saved with
     the weights: the run record (:mod:`s3d_model.run`) holds them."""
 
     def __init__(self, cfg: ModelConfig, meanshape, elevation_range, image_size, basis=None,
-                 mirror_plane=None, width_coupling=None):
+                 mirror_plane=None, width_coupling=None, front_side_iou=None):
         super().__init__()
         meanshape = torch.as_tensor(meanshape, dtype=torch.float32)
         n = decoder_resolution(cfg)
@@ -299,6 +303,7 @@ class S3DNet(nn.Module):
         self.image_size = int(image_size)
         self.mirror_axis = MIRROR_AXES[mirror_plane] + 1 if cfg.mirror else None
         self.width_coupling = None if width_coupling is None else float(width_coupling)
+        self.front_side_iou = None if front_side_iou is None else float(front_side_iou)
         self.register_buffer("meanshape", meanshape.clone(), persistent=False)
         self.register_buffer("basis", basis.reshape(k, n ** 3).clone(), persistent=False)
         self.register_buffer("elevation_range", torch.tensor([float(elevation_range[0]),
@@ -543,14 +548,16 @@ class S3DNet(nn.Module):
     @property
     def fit_scale_axes(self) -> str:
         """The stretch of the test-time fit, ``"xyz"`` or ``"width"``: ``[model]
-        fit_scale_axes`` with ``auto`` resolved by the category's width coupling."""
-        return scale_axes(self.cfg.fit_scale_axes, self.width_coupling)
+        fit_scale_axes`` with ``auto`` resolved by the category's width coupling
+        and front/side IoU."""
+        return scale_axes(self.cfg.fit_scale_axes, self.width_coupling, self.front_side_iou)
 
     @property
     def fit_scale_prior(self) -> float:
-        """The weight of the stretch's prior for :attr:`fit_scale_axes`."""
-        return (self.cfg.fit_scale_prior_width if self.fit_scale_axes == "width"
-                else self.cfg.fit_scale_prior)
+        """The weight of the stretch's prior (:func:`s3d_model.fitting.scale_prior`)."""
+        c = self.cfg
+        return scale_prior(c.fit_scale_axes, self.width_coupling, self.front_side_iou,
+                           c.fit_scale_prior, c.fit_scale_prior_width)
 
     def forward(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None):
         """:meth:`infer` as a dict: ``voxels`` (B, N, N, N), ``residual`` and
@@ -560,13 +567,13 @@ class S3DNet(nn.Module):
 
 
 def build_model(cfg: ModelConfig, meanshape, elevation_range, image_size, basis=None,
-                mirror_plane=None, width_coupling=None) -> S3DNet:
+                mirror_plane=None, width_coupling=None, front_side_iou=None) -> S3DNet:
     """The network of ``cfg`` (a :class:`ModelConfig`, or a TrainConfig whose
     ``model`` is used) around ``meanshape`` (N, N, N) (and ``basis``,
-    ``mirror_plane``, ``width_coupling``: :class:`S3DNet`)."""
+    ``mirror_plane``, ``width_coupling``, ``front_side_iou``: :class:`S3DNet`)."""
     cfg = getattr(cfg, "model", cfg)
     return S3DNet(cfg, meanshape, elevation_range, image_size, basis, mirror_plane,
-                  width_coupling)
+                  width_coupling, front_side_iou)
 
 
 def count_parameters(model: nn.Module) -> int:

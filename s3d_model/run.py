@@ -122,6 +122,12 @@ class RunRecord:
     """Package versions of the training."""
     threshold: float | None = None
     """The voxel threshold s3d-eval chose on val (RUN_DIR/threshold.json), or None."""
+    front_side_iou: float | None = None
+    """How alike the category looks from the front and the side, in [0, 1]
+    (:func:`s3d_data.meanshape.front_side_iou` of the training dataset's
+    train split), which ``[model] fit_scale_axes = "auto"`` reads too; None
+    where it was not measured (masks only, or a run recorded before it was:
+    ``auto`` then reads the width coupling alone, as it did)."""
 
     KEYS = ("camera", "config", "meanshape", "basis", "mirror_plane", "width_coupling",
             "category", "dataset", "manifest_sha256", "init", "versions")
@@ -142,6 +148,7 @@ class RunRecord:
                 "meanshape": torch.from_numpy(np.ascontiguousarray(self.meanshape)),
                 "basis": torch.from_numpy(np.ascontiguousarray(self.basis)),
                 "mirror_plane": self.mirror_plane, "width_coupling": self.width_coupling,
+                "front_side_iou": self.front_side_iou,
                 "category": self.category, "dataset": self.dataset,
                 "manifest_sha256": self.manifest_sha256, "init": self.init,
                 "versions": dict(self.versions)}
@@ -177,10 +184,15 @@ class RunRecord:
                                          and -1.0 <= coupling <= 1.0):
             raise RunError(f"{origin}: the run record's width_coupling {coupling!r} is not a "
                            "number in [-1, 1] or None")
+        sides = data.get("front_side_iou")
+        if sides is not None and not (isinstance(sides, (int, float)) and 0.0 <= sides <= 1.0):
+            raise RunError(f"{origin}: the run record's front_side_iou {sides!r} is not a "
+                           "number in [0, 1] or None")
         return cls(camera, config, ms, basis, plane,
                    None if coupling is None else float(coupling), str(data["category"]),
                    str(data["dataset"]), str(data["manifest_sha256"]), data["init"],
-                   dict(data["versions"]))
+                   dict(data["versions"]),
+                   front_side_iou=None if sides is None else float(sides))
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:
@@ -254,7 +266,8 @@ def model_from_record(record: RunRecord, weights: dict, device="cpu") -> S3DNet:
     """The network of a run record with ``weights`` (a state dict), in eval mode."""
     c = record.camera
     model = build_model(record.config.model, record.meanshape, c.elevation_range, c.image_size,
-                        record.basis, record.mirror_plane, record.width_coupling)
+                        record.basis, record.mirror_plane, record.width_coupling,
+                        record.front_side_iou)
     model.load_state_dict(weights)
     return model.to(device).eval()
 

@@ -61,7 +61,7 @@ from tqdm import tqdm
 
 from s3d_data.files import DeviceError, atomic_file, atomic_write_text, package_versions
 from s3d_data.files import resolve_device
-from s3d_data.meanshape import align_extents, shape_basis, width_coupling
+from s3d_data.meanshape import align_extents, front_side_iou, shape_basis, width_coupling
 
 from . import metrics as M
 from .config import TrainConfig, load_config
@@ -174,6 +174,9 @@ class RunData:
     """How far the category's depth follows its width (``[model]
     fit_scale_axes = "auto"``): of the train split's voxels, or the
     checkpoint's that the run continues; None without voxels."""
+    front_side_iou: float | None
+    """How alike the category looks from the front and the side (``auto``
+    too), of the same voxels or checkpoint; None without them."""
 
 
 def _camera_and_shape(info: DatasetInfo, source):
@@ -260,10 +263,13 @@ def load_data(data_dir, cfg: TrainConfig, ckpt=None, init_ckpt=None) -> RunData:
         meanshape = grids.mean(0).astype(np.float32)
     basis, plane = _basis_and_plane(info, cfg, train_set, meanshape, source, grids)
     if source is not None:
-        coupling = source["run"].width_coupling
+        coupling, sides = source["run"].width_coupling, source["run"].front_side_iou
+    elif train_set.has_voxels:
+        voxels = train_set.voxels.numpy()
+        coupling, sides = width_coupling(voxels), front_side_iou(voxels)
     else:
-        coupling = width_coupling(train_set.voxels.numpy()) if train_set.has_voxels else None
-    return RunData(info, train_set, val_set, meanshape, camera, basis, plane, coupling)
+        coupling = sides = None
+    return RunData(info, train_set, val_set, meanshape, camera, basis, plane, coupling, sides)
 
 
 def _basis_and_plane(info: DatasetInfo, cfg: TrainConfig, train_set: ViewSet, meanshape, source,
@@ -391,7 +397,8 @@ class Training:
         self.rank, self.world = rank, world
         self.model = build_model(cfg.model, record.meanshape, record.camera.elevation_range,
                                  record.camera.image_size, record.basis,
-                                 record.mirror_plane, record.width_coupling).to(device)
+                                 record.mirror_plane, record.width_coupling,
+                                 record.front_side_iou).to(device)
         if init_ckpt is not None:
             self.model.load_state_dict(init_ckpt["model"])
         self.opt, self.sched = make_optimiser(self.model, cfg)
@@ -616,7 +623,7 @@ def train(data_dir, out_dir, config=None, *, steps=None, resume=False, device="c
     data = load_data(data_dir, cfg, ckpt, init_ckpt)
     record = RunRecord(camera=data.camera, config=cfg, meanshape=data.meanshape,
                        basis=data.basis, mirror_plane=data.mirror_plane,
-                       width_coupling=data.width_coupling,
+                       width_coupling=data.width_coupling, front_side_iou=data.front_side_iou,
                        category=data.info.category, dataset=str(data.info.path.resolve()),
                        manifest_sha256=data.info.manifest_sha256,
                        init=str(init) if init is not None else None,

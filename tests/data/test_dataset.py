@@ -179,6 +179,25 @@ def test_width_coupling_says_whether_depth_follows_width():
     assert width_coupling(boxes(w, np.full(40, 12))) is None   # a depth that never varies
 
 
+def test_front_side_iou_says_whether_the_side_shows_other_parts_than_the_front():
+    from s3d_data.meanshape import front_side_iou
+    n = 32
+    c = (np.arange(n) + 0.5) / n - 0.5
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    body = (x ** 2 + z ** 2 < 0.09) & (np.abs(y) < 0.3)        # round: the side is the front
+    assert front_side_iou(body[None]) == 1.0
+    # a seat and a back behind it (+z; the front is -z): from the side an L, from the front a block
+    chair = ((np.abs(y + 0.05) < 0.04) | ((z > 0.3) & (y > -0.05))) & (np.abs(x) < 0.35) \
+        & (np.abs(z) < 0.35) & (y < 0.45)
+    sides = front_side_iou(chair[None])
+    assert sides is not None and sides < 0.6
+    empty = np.zeros((n, n, n), bool)
+    assert front_side_iou(np.stack([body, empty])) == 1.0        # empty grids skipped
+    assert front_side_iou(empty[None]) is None
+    with pytest.raises(ValueError, match="front_side_iou"):
+        front_side_iou(body)
+
+
 def test_aligned_grids_have_the_median_box_and_their_mean_is_sharp():
     from s3d_data.meanshape import align_extents, occupied_extent
     n = 32

@@ -276,7 +276,7 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     fit = tmp_path / "fit.toml"
     # 48 does not divide the 64-px masks: the fit takes the largest size that does
     fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\nfit_starts = 3\n'
-                   'fit_size = 48\n')
+                   'fit_size = 48\nfit_refine_steps = 2\n')
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "fit",
                       "--fit", fit, "--device", "cpu", "--no-pictures")
     assert code == 0, text
@@ -289,12 +289,16 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     assert rep["fit_size"] == 48 and rep["fit_px"] == 32
     md = (tmp_path / "fit" / "report.md").read_text()
     assert "Test-time fit to each input's mask" in md and "silhouettes at 32 px" in md
+    assert "fitted to the mask (5 steps, 2 more at 32 px)" in md   # the tables' row
+    assert f"Protocol: {rep['views_per_instance']} test view" in md
     # smoke's "auto" axes, resolved by the run's own width coupling, said in both reports
-    coupling = load_checkpoint(smoke_run / CHECKPOINT)["run"].width_coupling
+    run = load_checkpoint(smoke_run / CHECKPOINT)["run"]
+    coupling, sides = run.width_coupling, run.front_side_iou
     assert rep["fit_scale_axes"] == "auto" and rep["width_coupling"] == coupling
-    assert rep["fit_scale_axes_used"] == scale_axes("auto", coupling)
-    assert f"auto: the category's width coupling {coupling:.2f}" in \
-        (tmp_path / "fit" / "report.md").read_text()
+    assert sides is not None and rep["front_side_iou"] == sides
+    assert rep["fit_scale_axes_used"] == scale_axes("auto", coupling, sides)
+    assert (f"auto: the category's width coupling {coupling:.2f}, front/side IoU {sides:.2f})"
+            in (tmp_path / "fit" / "report.md").read_text())
     # not the run's own fit, so s3d-predict's threshold is left alone
     after = (smoke_run / "threshold.json").read_text() \
         if (smoke_run / "threshold.json").is_file() else None

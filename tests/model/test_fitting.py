@@ -76,3 +76,24 @@ def test_auto_stretch_axes_follow_the_categorys_width_coupling():
     assert scale_axes("auto", WIDTH_COUPLING_MIN - 0.01) == "xyz"
     assert scale_axes("auto", None) == "xyz"          # not measured: nothing tied
     assert scale_axes("xyz", 0.9) == "xyz" and scale_axes("width", -0.5) == "width"
+
+
+def test_auto_frees_x_and_z_where_the_side_shows_other_parts_than_the_front():
+    from s3d_model.fitting import FRONT_SIDE_MIN, WIDTH_COUPLING_MIN, scale_axes
+    coupled = WIDTH_COUPLING_MIN + 0.2
+    assert scale_axes("auto", coupled, FRONT_SIDE_MIN) == "width"         # a mug: round
+    assert scale_axes("auto", coupled, FRONT_SIDE_MIN - 0.01) == "xyz"    # a chair: seat, back
+    assert scale_axes("auto", coupled, None) == "width"   # a record before it: the coupling alone
+    assert scale_axes("auto", WIDTH_COUPLING_MIN - 0.01, 0.9) == "xyz"
+    assert scale_axes("width", coupled, 0.1) == "width"
+
+
+def test_the_stretch_prior_is_weak_where_the_categorys_depth_follows_its_width():
+    from s3d_model.fitting import WIDTH_COUPLING_MIN, scale_prior
+    weak, strong = 0.1, 1.0
+    assert scale_prior("auto", 0.87, 0.76, strong, weak) == weak      # a mug: tied
+    assert scale_prior("auto", 0.78, 0.40, strong, weak) == weak      # a chair: free, weak
+    assert scale_prior("auto", -0.38, 0.43, strong, weak) == strong   # an airplane
+    assert scale_prior("auto", None, None, strong, weak) == strong
+    assert scale_prior("xyz", 0.78, 0.40, strong, weak) == strong     # as set: the xyz prior
+    assert scale_prior("width", WIDTH_COUPLING_MIN - 0.5, None, strong, weak) == weak

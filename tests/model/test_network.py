@@ -309,17 +309,22 @@ def test_the_fits_prior_holds_the_shape_towards_the_mean():
     assert c_held < 0.8 * c_free
 
 
-@pytest.mark.parametrize("coupling, tied", [(0.87, True), (-0.38, False), (None, False)])
-def test_auto_ties_the_fits_width_where_the_categorys_depth_follows_it(coupling, tied):
+# a mug, a mug of a record before the front/side IoU, a chair, an airplane, a masks-only set
+@pytest.mark.parametrize("coupling, sides, tied, prior", [
+    (0.87, 0.76, True, 0.1), (0.87, None, True, 0.1), (0.78, 0.40, False, 0.1),
+    (-0.38, 0.43, False, 1.0), (None, None, False, 1.0)])
+def test_auto_ties_the_fits_width_where_the_categorys_depth_follows_it(coupling, sides, tied,
+                                                                       prior):
     ms = _cylinder(0.25, 0.3)
     cfg = ModelConfig(width=0.125, basis_size=2, free_residual=False, fit_steps=30,
                       fit_lr=0.05, fit_scale_lr=0.05, fit_scale_axes="auto",
                       fit_scale_prior=1.0, fit_scale_prior_width=0.1)
     basis = np.stack([_cylinder(0.35, 0.3) - ms, _cylinder(0.25, 0.42) - ms])
-    model = network.build_model(cfg, ms, (0.0, 40.0), 64, basis=basis, width_coupling=coupling)
+    model = network.build_model(cfg, ms, (0.0, 40.0), 64, basis=basis, width_coupling=coupling,
+                                front_side_iou=sides)
     _posed(model, [30.0, 30.0], [20.0, 20.0])
     assert model.fit_scale_axes == ("width" if tied else "xyz")
-    assert model.fit_scale_prior == (0.1 if tied else 1.0)   # tied, the depth follows the width
+    assert model.fit_scale_prior == prior    # weak where the category's depth follows its width
     thin = np.zeros_like(ms)
     thin[12:20, 4:28, 8:24] = 1.0  # narrower in x than in z: a free stretch makes them differ
     mask, K = _mask_of(thin, 30.0, 20.0)

@@ -166,8 +166,9 @@ def test_the_fit_to_the_mask_is_the_runs_own_unless_told(smoke_run, views, tmp_p
         pose = json.loads((tmp_path / name / "pose.json").read_text())
         steps[name], stretch[name] = pose["fit_steps"], pose["fit_stretch"]
         axes[name] = pose["fit_stretch_axes"]
-    coupling = load_checkpoint(smoke_run / CHECKPOINT)["run"].width_coupling
-    assert axes == {"own": scale_axes("auto", coupling), "none": None}
+    run = load_checkpoint(smoke_run / CHECKPOINT)["run"]
+    assert axes == {"own": scale_axes("auto", run.width_coupling, run.front_side_iou),
+                    "none": None}
     assert steps == {"own": 3, "none": 0}     # the smoke preset fits 3 steps
     assert len(stretch["own"]) == 3 and stretch["own"] != [1.0, 1.0, 1.0]  # and stretches
     assert stretch["none"] is None

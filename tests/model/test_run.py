@@ -16,7 +16,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 from s3d_data import shards
-from s3d_data.meanshape import width_coupling
+from s3d_data.meanshape import front_side_iou, width_coupling
 from s3d_model.cli import predict_main
 from s3d_model.evaluate import evaluate
 from s3d_model.predict import predict
@@ -130,6 +130,18 @@ def test_a_run_records_its_categorys_width_coupling_and_older_records_are_measur
     want = width_coupling(load_voxels(dataset_info(data), "train"))
     assert want is not None and ckpt["run"]["width_coupling"] == want
     assert load_checkpoint(run)["run"].width_coupling == want
+    sides = front_side_iou(load_voxels(dataset_info(data), "train"))
+    assert sides is not None and ckpt["run"]["front_side_iou"] == sides
+    assert load_checkpoint(run)["run"].front_side_iou == sides
+    # a record of before the front/side IoU: loaded as it was, "auto" reading the coupling alone
+    older = {**ckpt, "run": {k: v for k, v in ckpt["run"].items() if k != "front_side_iou"}}
+    (tmp_path / "older").mkdir()
+    torch.save(older, tmp_path / "older" / "checkpoint.pt")
+    assert load_checkpoint(tmp_path / "older")["run"].front_side_iou is None
+    torch.save({**ckpt, "run": {**ckpt["run"], "front_side_iou": -0.5}},
+               tmp_path / "older" / "checkpoint.pt")
+    with pytest.raises(RunError, match="front_side_iou"):
+        load_checkpoint(tmp_path / "older")
     # a record of before the coupling: measured on its training dataset while that is there
     old = {**ckpt, "format": FORMAT_BEFORE_COUPLING,
            "run": {k: v for k, v in ckpt["run"].items() if k != "width_coupling"}}
