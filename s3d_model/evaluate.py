@@ -1069,9 +1069,10 @@ def details_markdown(r):
 def report_markdown(reports, title=None):
     L = [f"# {title or 's3d-eval report'}", ""]
     views = sorted({r.get("views_per_instance", 2) for r in reports})
-    L.append(f"Protocol: {' or '.join(map(str, views))} test "
-             f"view{'s' if views != [1] else ''} per instance (seeded); the voxel threshold of every method is "
-             "the best of a sweep on val, applied unchanged to the reported split; pose error "
+    plural = "s" if views != [1] else ""
+    L.append(f"Protocol: {' or '.join(map(str, views))} test view{plural} per instance "
+             "(seeded); the voxel threshold of every method is the best of a sweep on val, "
+             "applied unchanged to the reported split; pose error "
              "arccos((tr(R_pred^T R_gt) − 1)/2); Acc π/6 = share under 30°; mean shape = the "
              "train split's mean grid.")
     L.append("")

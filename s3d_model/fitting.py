@@ -64,7 +64,8 @@ chairs 0.78, airplanes -0.38 on the 600-model catalogue (docs/TRAINING.md)."""
 
 
 FRONT_SIDE_MIN = 0.6
-"""... and where the category looks alike from the front and the side
+"""``auto`` ties x and z only where, besides the coupling, how alike the
+category looks from the front and the side
 (:func:`s3d_data.meanshape.front_side_iou` of its train split, the run
 record's ``front_side_iou``) reaches this: mugs 0.76, chairs 0.40,
 airplanes 0.43 on the 600-model catalogue.  Where the side shows other
