@@ -92,17 +92,16 @@ def scale_axes(setting: str, coupling: float | None, front_side: float | None = 
     return "width" if tied else "xyz"
 
 
-def scale_prior(setting: str, coupling: float | None, front_side: float | None,
-                prior: float, prior_width: float) -> float:
+def scale_prior(setting: str, coupling: float | None, prior: float, prior_width: float) -> float:
     """The weight of the fit's stretch prior for ``[model] fit_scale_axes``
     = ``setting`` (``fit_scale_prior`` = ``prior``, ``fit_scale_prior_width``
-    = ``prior_width``): ``prior_width`` where x and z are tied, and where
-    ``auto`` frees them in a category whose depth follows its width (a
-    chair: the strong ``xyz`` prior would hold a bench at the catalogue's
-    depth and width, docs/TRAINING.md); else ``prior`` (an airplane)."""
-    coupled = setting == "auto" and coupling is not None and coupling >= WIDTH_COUPLING_MIN
-    tied = scale_axes(setting, coupling, front_side) == "width"
-    return prior_width if tied or coupled else prior
+    = ``prior_width``): ``prior_width`` where x and z are tied (``width``),
+    and with ``auto`` wherever the category's depth follows its width, tied
+    (a mug) or freed by :func:`scale_axes` (a chair: the strong ``xyz`` prior
+    would hold a bench at the catalogue's depth and width, docs/TRAINING.md);
+    else ``prior`` (an airplane, or ``xyz`` as set)."""
+    coupled = coupling is not None and coupling >= WIDTH_COUPLING_MIN
+    return prior_width if setting == "width" or (setting == "auto" and coupled) else prior
 
 
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,

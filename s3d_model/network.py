@@ -556,8 +556,8 @@ class S3DNet(nn.Module):
     def fit_scale_prior(self) -> float:
         """The weight of the stretch's prior (:func:`s3d_model.fitting.scale_prior`)."""
         c = self.cfg
-        return scale_prior(c.fit_scale_axes, self.width_coupling, self.front_side_iou,
-                           c.fit_scale_prior, c.fit_scale_prior_width)
+        return scale_prior(c.fit_scale_axes, self.width_coupling, c.fit_scale_prior,
+                           c.fit_scale_prior_width)
 
     def forward(self, rgb, mask=None, K=None, distance=None, size=None, depth_samples=None):
         """:meth:`infer` as a dict: ``voxels`` (B, N, N, N), ``residual`` and

@@ -179,20 +179,21 @@ class RunRecord:
         if plane not in (None, "x", "z") or (config.model.mirror and plane is None):
             raise RunError(f"{origin}: the run record's mirror_plane {plane!r} is not x, z or "
                            "None (and [model] mirror needs one)")
-        coupling = data["width_coupling"]
-        if coupling is not None and not (isinstance(coupling, (int, float))
-                                         and -1.0 <= coupling <= 1.0):
-            raise RunError(f"{origin}: the run record's width_coupling {coupling!r} is not a "
-                           "number in [-1, 1] or None")
-        sides = data.get("front_side_iou")
-        if sides is not None and not (isinstance(sides, (int, float)) and 0.0 <= sides <= 1.0):
-            raise RunError(f"{origin}: the run record's front_side_iou {sides!r} is not a "
-                           "number in [0, 1] or None")
-        return cls(camera, config, ms, basis, plane,
-                   None if coupling is None else float(coupling), str(data["category"]),
+        coupling = _statistic(data, "width_coupling", -1.0, origin)
+        sides = _statistic(data, "front_side_iou", 0.0, origin)
+        return cls(camera, config, ms, basis, plane, coupling, str(data["category"]),
                    str(data["dataset"]), str(data["manifest_sha256"]), data["init"],
-                   dict(data["versions"]),
-                   front_side_iou=None if sides is None else float(sides))
+                   dict(data["versions"]), front_side_iou=sides)
+
+
+def _statistic(data: dict, key: str, low: float, origin: str) -> float | None:
+    """A category statistic of a run record (a number in [low, 1], or None
+    where absent or unmeasured); :class:`RunError` naming it otherwise."""
+    value = data.get(key)
+    if value is not None and not (isinstance(value, (int, float)) and low <= value <= 1.0):
+        raise RunError(f"{origin}: the run record's {key} {value!r} is not a number in "
+                       f"[{low:g}, 1] or None")
+    return None if value is None else float(value)
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:

@@ -91,9 +91,9 @@ def test_auto_frees_x_and_z_where_the_side_shows_other_parts_than_the_front():
 def test_the_stretch_prior_is_weak_where_the_categorys_depth_follows_its_width():
     from s3d_model.fitting import WIDTH_COUPLING_MIN, scale_prior
     weak, strong = 0.1, 1.0
-    assert scale_prior("auto", 0.87, 0.76, strong, weak) == weak      # a mug: tied
-    assert scale_prior("auto", 0.78, 0.40, strong, weak) == weak      # a chair: free, weak
-    assert scale_prior("auto", -0.38, 0.43, strong, weak) == strong   # an airplane
-    assert scale_prior("auto", None, None, strong, weak) == strong
-    assert scale_prior("xyz", 0.78, 0.40, strong, weak) == strong     # as set: the xyz prior
-    assert scale_prior("width", WIDTH_COUPLING_MIN - 0.5, None, strong, weak) == weak
+    assert scale_prior("auto", 0.87, strong, weak) == weak      # a mug: tied
+    assert scale_prior("auto", 0.78, strong, weak) == weak      # a chair: free, weak
+    assert scale_prior("auto", -0.38, strong, weak) == strong   # an airplane
+    assert scale_prior("auto", None, strong, weak) == strong
+    assert scale_prior("xyz", 0.78, strong, weak) == strong     # as set: the xyz prior
+    assert scale_prior("width", WIDTH_COUPLING_MIN - 0.5, strong, weak) == weak
