@@ -87,8 +87,7 @@ def scale_axes(setting: str, coupling: float | None, front_side: float | None = 
     the width it does), else ``"xyz"``."""
     if setting != "auto":
         return setting
-    tied = (coupling is not None and coupling >= WIDTH_COUPLING_MIN
-            and (front_side is None or front_side >= FRONT_SIDE_MIN))
+    tied = _coupled(coupling) and (front_side is None or front_side >= FRONT_SIDE_MIN)
     return "width" if tied else "xyz"
 
 
@@ -100,8 +99,13 @@ def scale_prior(setting: str, coupling: float | None, prior: float, prior_width:
     (a mug) or freed by :func:`scale_axes` (a chair: the strong ``xyz`` prior
     would hold a bench at the catalogue's depth and width, docs/TRAINING.md);
     else ``prior`` (an airplane, or ``xyz`` as set)."""
-    coupled = coupling is not None and coupling >= WIDTH_COUPLING_MIN
-    return prior_width if setting == "width" or (setting == "auto" and coupled) else prior
+    return prior_width if setting == "width" or (setting == "auto" and _coupled(coupling)) else prior
+
+
+def _coupled(coupling: float | None) -> bool:
+    """Whether a category's depth follows its width (a measured width
+    coupling of at least :data:`WIDTH_COUPLING_MIN`)."""
+    return coupling is not None and coupling >= WIDTH_COUPLING_MIN
 
 
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
