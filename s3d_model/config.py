@@ -204,6 +204,20 @@ class ModelConfig(_Config):
     ``auto`` frees x and z in a category whose depth follows its width (a
     chair; :func:`s3d_model.fitting.scale_prior`): ``fit_scale_prior`` would
     hold a bench at a catalogue chair's proportions."""
+    fit_residual_size: int = setting(0, 0, 32, kind=int)
+    """A free residual in the test-time fit beside the basis: a grid of this
+    many cells a side, upsampled trilinearly to N^3 and added to dV, fitted
+    with the coefficients (:func:`s3d_model.fitting.fit_to_mask`), so the
+    fit can make a shape the catalogue's modes do not span (a lounge's
+    reclined back).  Coarse, so it bends parts rather than carving along
+    single rays.  0 = off."""
+    fit_residual_lr: float = setting(0.02, 1e-6, 10.0)
+    """Adam's step size for the fit's free residual (``fit_residual_size``),
+    in units of occupancy."""
+    fit_residual_prior: float = setting(1.0, 0.0, 1e6)
+    """Weight of mean(r^2) on the fit's free residual r
+    (``fit_residual_size``): it keeps the residual to what the mask asks
+    for, where the basis cannot follow it."""
     fit_scale_axes: str = setting("xyz", choices=("xyz", "width", "auto"))
     """The stretch of ``fit_scale_lr``: ``xyz``, a scale per axis; ``width``,
     one scale for x and z and one for y (height), so that the depth one

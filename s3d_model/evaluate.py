@@ -320,7 +320,8 @@ class Subject:
 FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts",
             "fit_azimuth_starts", "fit_screen_steps", "fit_pose_lr",
             "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes",
-            "fit_size", "fit_depth_samples", "fit_refine_steps")
+            "fit_size", "fit_depth_samples", "fit_refine_steps",
+            "fit_residual_size", "fit_residual_lr", "fit_residual_prior")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -984,6 +985,10 @@ def _fit_line(r) -> str:
             "fit_scale_prior_width" if used == "width" else "fit_scale_prior", r["fit_scale_prior"]))
         pose += (f", V stretched {axes} (step {r['fit_scale_lr']:g}, prior "
                  f"{prior:g} on the log scales)")
+    if r.get("fit_residual_size"):
+        g = r["fit_residual_size"]
+        pose += (f", a free {g}×{g}×{g} residual beside the basis (step "
+                 f"{r['fit_residual_lr']:g}, prior {r['fit_residual_prior']:g})")
     if r.get("fit_size") or r.get("fit_depth_samples"):
         fine = (f"silhouettes at {r.get('fit_px') or r.get('fit_size') or 'the run’s'} px and "
                 f"{r.get('fit_depth_samples') or 'the run’s'} samples a ray")

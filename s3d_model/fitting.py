@@ -111,7 +111,7 @@ def _coupled(coupling: float | None) -> bool:
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
                 steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None,
                 per_area=False, scale_lr=0.0, scale_prior=0.0, scale_axes="xyz",
-                scale_start=None, scale_init=None):
+                scale_start=None, scale_init=None, residual=None, residual_init=None):
     """Basis coefficients (and a pose) fitted to each image's mask.
 
     compose: dV (B, N, N, N) -> V (B, N, N, N) in [0, 1] (the network's
@@ -134,9 +134,14 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     stretch starts from and its prior is about (the network's, ``[model]
     stretch_head``; with scale_lr = 0 V is stretched by them as they are),
     or None: zeros; scale_init: (B, 3) log scales to start from instead
-    (an earlier fit's, which this one goes on from), or None.
+    (an earlier fit's, which this one goes on from), or None; residual:
+    (size G, step size, prior weight) of a free residual r (B, G, G, G)
+    fitted beside c (:func:`coarse_residual`: upsampled and added to dV,
+    with ``prior`` * mean(r^2)), or None; residual_init: (B, G, G, G) the
+    r to start from (an earlier fit's), or None: zeros.
 
-    Returns (c (B, K), pose, loss (B,), log_scale (B, 3)): c float32; with
+    Returns (c (B, K), pose, loss (B,), log_scale (B, 3), r (B, G, G, G) or
+    None): c float32; with
     ``pose_lr`` > 0 the fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)),
     ``elevation`` (B,) and ``R`` (B, 3, 3), else ``pose`` as given; each
     image's objective at the end (data term + prior terms); the fitted log
@@ -155,39 +160,63 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
         free, moved, log_scales = _log_scales(len(c), scale_axes, scale_lr, scale_start, c,
                                               scale_init)
         stretched = scale_lr > 0 or scale_start is not None
-        groups = [{"params": [c], "lr": lr}]
-        if pose_lr > 0:
-            groups.append({"params": [az, el], "lr": pose_lr})
-        if scale_lr > 0:
-            groups.append({"params": [free], "lr": scale_lr})
-        opt = torch.optim.Adam(groups)
+        r = _free_residual(len(c), residual, residual_init, c)
+        opt = torch.optim.Adam([{"params": ps, "lr": rate} for ps, rate in (
+            ([c], lr), ([r], residual and residual[1]), ([az, el], pose_lr), ([free], scale_lr))
+            if ps[0] is not None and rate])
 
         def objective():
             dv = (c @ basis).reshape(-1, n, n, n)
+            if r is not None:
+                dv = dv + coarse_residual(r, n)
             V = compose(dv if base is None else base.detach() + dv)
             log_s = log_scales()
             R = rotation_from_angles(az, el) if pose_lr > 0 else pose["R"].detach().float()
             # the stretch read at the rays' samples: no grid resampled per step
             sil = project_silhouette(V, K_s, R, t, size, depth_samples,
                                      scale=torch.exp(log_s) if stretched else None)
-            return (misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
+            loss = (misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
                     + scale_prior * (moved() ** 2).mean(-1))
+            return loss if r is None else loss + residual[2] * (r ** 2).mean((-1, -2, -3))
 
-        for _ in range(steps):
-            loss = objective().sum()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            if pose_lr > 0 and elevation_range is not None:
-                with torch.no_grad():
-                    el.clamp_(float(elevation_range[0]), float(elevation_range[1]))
+        _descend(objective, opt, steps, el if pose_lr > 0 else None, elevation_range)
         with torch.no_grad():
             final = objective()
             log_s = log_scales()
+    r = None if r is None else r.detach()
     if pose_lr <= 0:
-        return c.detach(), pose, final, log_s.detach()
+        return c.detach(), pose, final, log_s.detach(), r
     az, el = torch.remainder(az.detach(), 360.0), el.detach()
-    return c.detach(), _pose(az, el, rotation_from_angles(az, el)), final, log_s.detach()
+    return c.detach(), _pose(az, el, rotation_from_angles(az, el)), final, log_s.detach(), r
+
+
+def _descend(objective, opt, steps, el, elevation_range):
+    """``steps`` Adam steps on objective().sum(), the elevation ``el`` (or
+    None: not fitted) kept in ``elevation_range`` (or None)."""
+    for _ in range(steps):
+        loss = objective().sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if el is not None and elevation_range is not None:
+            with torch.no_grad():
+                el.clamp_(float(elevation_range[0]), float(elevation_range[1]))
+
+
+def coarse_residual(r, n):
+    """The fit's free residual r (B, G, G, G) as a dV (B, n, n, n):
+    trilinear upsampling (align_corners False: each coarse cell covers n / G
+    cells).  Differentiable."""
+    return F.interpolate(r[:, None], size=(n, n, n), mode="trilinear", align_corners=False)[:, 0]
+
+
+def _free_residual(B, residual, init, like):
+    """The fit's free residual parameter (B, G, G, G), or None (off)."""
+    if residual is None or residual[0] <= 0:
+        return None
+    g = int(residual[0])
+    r = like.new_zeros(B, g, g, g) if init is None else init.detach().float().clone()
+    return r.requires_grad_(True)
 
 
 def _log_scales(B, scale_axes, scale_lr, scale_start, like, scale_init=None):
@@ -221,7 +250,8 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
                     depth_samples, steps, prior, lr, pose_lr=0.0, elevation_range=None,
                     base=None, per_area=False, scale_lr=0.0, scale_prior=0.0,
                     scale_axes="xyz", screen_steps=0, keep=0, scale_start=None,
-                    refine_steps=0, refine_size=None, refine_depth_samples=None):
+                    refine_steps=0, refine_size=None, refine_depth_samples=None,
+                    residual=None):
     """:func:`fit_to_mask` from S start poses per image, keeping for each
     image the start whose fit ends with the lowest objective.
 
@@ -235,8 +265,10 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
     refine_depth_samples: with refine_steps > 0, every fitted start goes on
     that many steps with silhouettes at refine_size pixels and
     refine_depth_samples a ray (a finer projection than ``size``'s), and
-    the objective there chooses among them.  Returns (c (B, K), pose (B,),
-    winner (B,) long index into S, log_scale (B, 3)); pose has ``cos``,
+    the objective there chooses among them; residual: :func:`fit_to_mask`'s
+    free residual (size, step size, prior), or None.  Returns (c (B, K),
+    pose (B,), winner (B,) long index into S, log_scale (B, 3), r (B, G, G,
+    G) or None); pose has ``cos``,
     ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3).  With S = 1
     this is :func:`fit_to_mask` from that start.
     """
@@ -255,21 +287,21 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
                 for k in ("azimuth", "elevation", "R")}
         return fit_to_mask(compose, basis, rep(coefficients, s), flat, rep(mask, s), rep(K, s),
                            distance, size, depth_samples, n_steps, *args, rep(base, s), *rest,
-                           rep(scale_start, s))
+                           rep(scale_start, s), residual=residual)
 
     index = torch.arange(S, device=starts["azimuth"].device).expand(B, S)
     if screen_steps > 0 and 0 < keep < S:
         screened = run(index, screen_steps)[2].reshape(B, S)
         index = screened.argsort(dim=1, stable=True)[:, :keep].sort(1).values
-    c, pose, final, log_s = run(index, steps)
+    c, pose, final, log_s, r = run(index, steps)
     if refine_steps > 0:
         s = index.shape[1]
-        c, pose, final, log_s = fit_to_mask(
+        c, pose, final, log_s, r = fit_to_mask(
             compose, basis, c, pose, rep(mask, s), rep(K, s), distance, refine_size,
             refine_depth_samples, refine_steps, *args, rep(base, s), *rest,
-            rep(scale_start, s), log_s)
+            rep(scale_start, s), log_s, residual, r)
     best = final.reshape(B, index.shape[1]).argmin(1)
     pick = torch.arange(B, device=best.device) * index.shape[1] + best
     winner = index[torch.arange(B, device=best.device), best]
     return (c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]),
-            winner, log_s[pick])
+            winner, log_s[pick], None if r is None else r[pick])

@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .fitting import fit_from_starts, scale_axes, scale_prior, stretch
+from .fitting import coarse_residual, fit_from_starts, scale_axes, scale_prior, stretch
 from .projection import (at_silhouette_size, camera_translation, fit_silhouette_size,
                          project_silhouette, rotation_from_angles, rotation_from_cos_sin)
 
@@ -488,15 +488,19 @@ class S3DNet(nn.Module):
                     cfg.fit_depth_samples or depth_samples)
             # refined: the whole fit at the run's projection, then the fine one
             first = (size, depth_samples) if cfg.fit_refine_steps else fine
-            c, fitted, _, fit_log_s = fit_from_starts(
+            residual = ((cfg.fit_residual_size, cfg.fit_residual_lr, cfg.fit_residual_prior)
+                        if cfg.fit_residual_size else None)
+            c, fitted, _, fit_log_s, r = fit_from_starts(
                 self.compose, self.basis, coeff, starts, mask, K, distance, *first,
                 cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
                 base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior,
                 self.fit_scale_axes,
                 cfg.fit_screen_steps, cfg.fit_starts, log_s,
-                cfg.fit_refine_steps, *fine)
+                cfg.fit_refine_steps, *fine, residual)
             out.network_voxels, out.network_pose = out.voxels, out.pose()
             out.residual = self._plus_basis(base, c)
+            if r is not None:
+                out.residual = out.residual + coarse_residual(r, out.residual.shape[-1])
             out.voxels = self.compose(out.residual).float()
             if cfg.fit_scale_lr > 0 or log_s is not None:
                 out.voxels = stretch(out.voxels, fit_log_s)

@@ -1,5 +1,6 @@
-"""Fixtures of the model tests: one thread, and a small rendered mug dataset
-made with the real `s3d-data render` CLI (skipped without a GL backend)."""
+"""Fixtures of the model tests: one thread, a small rendered mug dataset
+made with the real `s3d-data render` CLI (skipped without a GL backend), and
+a `smoke` run trained on it."""
 
 import os
 import subprocess
@@ -50,6 +51,16 @@ def mug_dataset(tmp_path_factory):
     path = out / "mug"
     assert (path / "manifest.json").is_file() and (path / "meanshape.npy").is_file()
     return path
+
+
+@pytest.fixture(scope="session")
+def smoke_run(mug_dataset, tmp_path_factory):
+    """A `smoke` run on the mug fixture, trained once per session."""
+    from s3d_model.trainer import train
+    run = tmp_path_factory.getbasetemp() / "eval-smoke-run"
+    if not (run / "summary.json").is_file():
+        train(mug_dataset, run, "smoke", progress=False, device="cpu", log=lambda m: None)
+    return run
 
 
 @pytest.fixture(scope="session")

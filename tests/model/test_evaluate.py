@@ -18,17 +18,6 @@ NPZ_KEYS = {"model_id", "view", "occupancy", "azimuth", "elevation", "azimuth_gt
             "elevation_gt"}
 
 
-@pytest.fixture(scope="session")
-def smoke_run(mug_dataset, tmp_path_factory):
-    """A `smoke` run on the mug fixture, trained once per session (shared with
-    test_predict.py through the session's base temp directory)."""
-    from s3d_model.trainer import train
-    run = tmp_path_factory.getbasetemp() / "eval-smoke-run"
-    if not (run / "summary.json").is_file():
-        train(mug_dataset, run, "smoke", progress=False, device="cpu", log=lambda m: None)
-    return run
-
-
 def _cli(*args):
     result = CliRunner().invoke(eval_main, [str(a) for a in args])
     return result.exit_code, result.output  # click >= 8.2: stdout and stderr interleaved

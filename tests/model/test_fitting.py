@@ -58,14 +58,14 @@ def test_the_fit_stretches_a_shape_the_basis_cannot_bend_to_the_mask():
                               camera_translation(1, 2.0), 64, 64)
     args = (lambda dv: box + dv, torch.zeros(1, n ** 3), torch.zeros(1, 1), pose, mask, K, 2.0,
             size, 64, 150, 0.0, 0.05)
-    _, _, held, log_s0 = fit_to_mask(*args, per_area=True)
-    _, _, fitted, log_s = fit_to_mask(*args, per_area=True, scale_lr=0.05)
+    _, _, held, log_s0, _ = fit_to_mask(*args, per_area=True)
+    _, _, fitted, log_s, _ = fit_to_mask(*args, per_area=True, scale_lr=0.05)
     assert torch.equal(log_s0, torch.zeros(1, 3))
     assert float(fitted) < 0.25 * float(held)
     s = torch.exp(log_s)[0]
     assert float(s[1]) > 1.3 and float(s[0]) < 0.85 and float(s[2]) < 0.85
     # In width and height: x and z share one scale, and it still follows.
-    _, _, tied, log_w = fit_to_mask(*args, per_area=True, scale_lr=0.05, scale_axes="width")
+    _, _, tied, log_w, _ = fit_to_mask(*args, per_area=True, scale_lr=0.05, scale_axes="width")
     assert float(log_w[0, 0]) == float(log_w[0, 2]) and float(tied) < 0.25 * float(held)
     assert float(torch.exp(log_w)[0, 1]) > 1.3
 
@@ -97,3 +97,33 @@ def test_the_stretch_prior_is_weak_where_the_categorys_depth_follows_its_width()
     assert scale_prior("auto", None, strong, weak) == strong
     assert scale_prior("xyz", 0.78, strong, weak) == strong     # as set: the xyz prior
     assert scale_prior("width", WIDTH_COUPLING_MIN - 0.5, strong, weak) == weak
+
+
+def test_the_fits_free_residual_adds_a_part_the_basis_does_not_span():
+    # The basis cannot move the box (one zero mode); the mask has a block on
+    # top of it, which only the free residual can add.
+    from s3d_model.fitting import coarse_residual
+    n = 32
+    box = torch.zeros(1, n, n, n)
+    box[0, 10:22, 8:18, 10:22] = 1.0
+    target = box.clone()
+    target[0, 12:20, 18:26, 12:20] = 1.0
+    K = intrinsics(64, 40.0)[None]
+    pose = {"azimuth": torch.tensor([30.0]), "elevation": torch.tensor([20.0])}
+    pose["R"] = rotation_from_angles(pose["azimuth"], pose["elevation"])
+    mask = project_silhouette(target, K, pose["R"], camera_translation(1, 2.0), 64, 64)
+    args = (lambda dv: (box + dv).clamp(0, 1), torch.zeros(1, n ** 3), torch.zeros(1, 1), pose,
+            mask, K, 2.0, 32, 64, 150, 0.0, 0.05)
+    *_, plain, _, none = fit_to_mask(*args, per_area=True)
+    assert none is None
+    *_, free, _, r = fit_to_mask(*args, per_area=True, residual=(8, 0.05, 0.1))
+    assert r.shape == (1, 8, 8, 8)
+    assert float(free) < 0.3 * float(plain)
+    # the residual grows where the block is (spread along the rays that see
+    # it: one view), not below the box
+    up = coarse_residual(r, n)[0]
+    assert float(up[12:20, 18:26, 12:20].mean()) > 0.15
+    assert float(up[:, :6].abs().mean()) < 0.05
+    # and a strong prior holds it at zero
+    *_, held, _, r0 = fit_to_mask(*args, per_area=True, residual=(8, 0.05, 1e5))
+    assert float(r0.abs().max()) < 1e-3 and float(held) > 0.9 * float(plain)

@@ -17,16 +17,6 @@ from s3d_model.run import CHECKPOINT, load_checkpoint
 FILES = {"voxels.npy", "mesh.obj", "mesh.ply", "points.ply", "pose.json", "preview.png"}
 
 
-@pytest.fixture(scope="session")
-def smoke_run(mug_dataset, tmp_path_factory):
-    """As in test_evaluate.py: one `smoke` run per session, in the base temp dir."""
-    from s3d_model.trainer import train
-    run = tmp_path_factory.getbasetemp() / "eval-smoke-run"
-    if not (run / "summary.json").is_file():
-        train(mug_dataset, run, "smoke", progress=False, device="cpu", log=lambda m: None)
-    return run
-
-
 @pytest.fixture(scope="module")
 def views(mug_dataset):
     """Two test views (rgb, mask, azimuth) of the mug fixture."""
