@@ -488,19 +488,15 @@ class S3DNet(nn.Module):
                     cfg.fit_depth_samples or depth_samples)
             # refined: the whole fit at the run's projection, then the fine one
             first = (size, depth_samples) if cfg.fit_refine_steps else fine
-            residual = ((cfg.fit_residual_size, cfg.fit_residual_lr, cfg.fit_residual_prior)
-                        if cfg.fit_residual_size else None)
             c, fitted, _, fit_log_s, r = fit_from_starts(
                 self.compose, self.basis, coeff, starts, mask, K, distance, *first,
                 cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
                 base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior,
                 self.fit_scale_axes,
                 cfg.fit_screen_steps, cfg.fit_starts, log_s,
-                cfg.fit_refine_steps, *fine, residual)
+                cfg.fit_refine_steps, *fine, self.fit_residual)
             out.network_voxels, out.network_pose = out.voxels, out.pose()
-            out.residual = self._plus_basis(base, c)
-            if r is not None:
-                out.residual = out.residual + coarse_residual(r, out.residual.shape[-1])
+            out.residual = self.fitted_residual(base, c, r)
             out.voxels = self.compose(out.residual).float()
             if cfg.fit_scale_lr > 0 or log_s is not None:
                 out.voxels = stretch(out.voxels, fit_log_s)
@@ -548,6 +544,22 @@ class S3DNet(nn.Module):
         take = order[:, :S - 1]
         ar = torch.arange(B, device=take.device)[:, None]
         return {k: torch.cat([starts[k], hyp[k][ar, take]], 1) for k in starts}
+
+    @property
+    def fit_residual(self):
+        """The test-time fit's free residual, (size, step size, prior) of
+        ``[model] fit_residual_*`` for :func:`s3d_model.fitting.fit_to_mask`,
+        or None (off)."""
+        c = self.cfg
+        return (c.fit_residual_size, c.fit_residual_lr, c.fit_residual_prior) \
+            if c.fit_residual_size else None
+
+    def fitted_residual(self, base, c, r=None):
+        """dV (B, N, N, N) of a fit's answer: the decoder's part ``base`` (or
+        None), the basis coefficients c (B, K) and the free residual r (B, G,
+        G, G) or None."""
+        dv = self._plus_basis(base, c)
+        return dv if r is None else dv + coarse_residual(r, dv.shape[-1])
 
     @property
     def fit_scale_axes(self) -> str:

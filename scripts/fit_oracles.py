@@ -68,22 +68,16 @@ def _true_pose_shape(model, rgb, mask, K, distance, first, fine, true_pose):
     code = model.encode(rgb).float()
     coeff, base, log_s = model.coefficients(code).float(), model._decoder_residual(code), \
         model.log_scale(code)
-    residual = ((cfg.fit_residual_size, cfg.fit_residual_lr, cfg.fit_residual_prior)
-                if cfg.fit_residual_size else None)
     kw = dict(pose_lr=0.0, base=base, per_area=cfg.fit_per_area, scale_lr=cfg.fit_scale_lr,
               scale_prior=model.fit_scale_prior, scale_axes=model.fit_scale_axes,
-              scale_start=log_s, residual=residual)
+              scale_start=log_s, residual=model.fit_residual)
     c, _, _, ls, r = fit_to_mask(model.compose, model.basis, coeff, true_pose, mask, K, distance,
                                  *first, cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, **kw)
     if cfg.fit_refine_steps:
         c, _, _, ls, r = fit_to_mask(model.compose, model.basis, c, true_pose, mask, K, distance,
                                      *fine, cfg.fit_refine_steps, cfg.fit_prior, cfg.fit_lr, **kw,
                                      scale_init=ls, residual_init=r)
-    dv = model._plus_basis(base, c)
-    if r is not None:
-        from s3d_model.fitting import coarse_residual
-        dv = dv + coarse_residual(r, dv.shape[-1])
-    V = model.compose(dv).float()
+    V = model.compose(model.fitted_residual(base, c, r)).float()
     return V if ls is None else stretch(V, ls)
 
 
