@@ -10,7 +10,14 @@ writes, measured in the same run, on the same meshes, with the same outputs.
   render, PIL box filters to 64² RGB and mask, every 4th depth sample; trimesh
   voxels (``voxelized(1/32).fill()``, mapped onto our grid as in
   bench/voxelize.py); RGB and mask PNGs, depth EXR, camera JSON and voxels
-  written into one tar.  pyrender as installed (its own shaders, 4x MSAA).
+  written into one tar.  pyrender's own shaders, one sample a supersample as
+  ours: pyrender's ``OffscreenRenderer`` draws into a 4-sample multisampled
+  framebuffer where the platform has framebuffers (EGL) and not on OSMesa, so
+  the loop as installed does four times the rasterising on EGL that it does
+  on OSMesa and that ours does; the baseline turns that off (0 samples) so
+  both backends compare like for like.
+- pyrender as installed (``--msaa-baseline``), kept as what it is: the same
+  loop with pyrender's 4-sample multisampling left on (on EGL).
 - naive baseline (``--naive``), kept only as what it is: a new scene and a new
   offscreen renderer per view, one file per image.
 - ours: ``s3d-data render``'s code path (``dataset.render_dataset``) with
@@ -80,12 +87,25 @@ def _prepared(ref, spec):
     return normalize(mesh)[0]
 
 
-def fair(backend: str, models: int, real: str | None) -> dict:
-    """The fair baseline (see the module docstring); run in its own process."""
+def _single_sampled():
+    """pyrender's offscreen framebuffer with 0 samples instead of its 4: the
+    renderbuffers it would make multisampled are made plain, and its blit
+    into the framebuffer it reads back copies them as they are."""
+    import pyrender.renderer as R
+    multisampled = R.glRenderbufferStorageMultisample
+    R.glRenderbufferStorageMultisample = \
+        lambda target, samples, fmt, w, h: multisampled(target, 0, fmt, w, h)
+
+
+def fair(backend: str, models: int, real: str | None, msaa: bool = False) -> dict:
+    """The fair baseline (see the module docstring); run in its own process.
+    msaa: leave pyrender's multisampling on (pyrender as installed)."""
     os.environ["PYOPENGL_PLATFORM"] = backend
     import numpy as np
     import pyrender
     from PIL import Image
+    if not msaa:
+        _single_sampled()
 
     from s3d_data import cameras, shards
     from s3d_data.pipeline import view_cameras
@@ -257,12 +277,13 @@ def ours(backend: str, models: int, real: str | None, workers: int) -> dict:
             "rejected": len(s.rejected)}
 
 
-CHILDREN = {"fair": fair, "naive": naive, "profile": profile}
+CHILDREN = {"fair": fair, "fair-msaa": lambda *a: fair(*a, msaa=True), "naive": naive,
+            "profile": profile}
 
 
 def _in_child(kind, backend, models, real):
     """Run ``kind`` in a fresh process (the GL platform is fixed per process,
-    and the baselines must see pyrender as installed)."""
+    and the baselines load pyrender in full, as a user's loop does)."""
     cmd = [sys.executable, __file__, "--child", kind, "--backends", backend, "--models", str(models)]
     if real:
         cmd += ["--real", real]
@@ -284,6 +305,8 @@ def main():
     ap.add_argument("--backends", default="egl,osmesa")
     ap.add_argument("--workers", default="1,2", help="worker counts of ours, comma-separated")
     ap.add_argument("--naive", action="store_true", help="also the naive baseline (a renderer per view)")
+    ap.add_argument("--msaa-baseline", action="store_true",
+                    help="also the plain loop with pyrender's 4-sample multisampling left on (EGL)")
     ap.add_argument("--profile", action="store_true", help="also ours in one process, per stage")
     ap.add_argument("--json", help="write every row's figures to this file")
     ap.add_argument("--child", choices=sorted(CHILDREN), help=argparse.SUPPRESS)
@@ -314,6 +337,9 @@ def main():
         for backend in backends:
             base = _in_child("fair", backend, args.models, real)
             row(label, backend, "fair baseline (1 process)", base, None)
+            if args.msaa_baseline:
+                row(label, backend, "plain loop, pyrender as installed (4x MSAA on EGL)",
+                    _in_child("fair-msaa", backend, args.models, real), base)
             if args.naive:
                 row(label, backend, "naive baseline (a renderer per view)",
                     _in_child("naive", backend, args.models, real), base)
