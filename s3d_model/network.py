@@ -484,17 +484,8 @@ class S3DNet(nn.Module):
         if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
                 and distance is not None:
             starts = self._fit_starts(out, errors, V, mask, K, distance, size, depth_samples)
-            fine = (fit_silhouette_size(cfg.fit_size, size, mask.shape[-1]),
-                    cfg.fit_depth_samples or depth_samples)
-            # refined: the whole fit at the run's projection, then the fine one
-            first = (size, depth_samples) if cfg.fit_refine_steps else fine
-            c, fitted, _, fit_log_s, r = fit_from_starts(
-                self.compose, self.basis, coeff, starts, mask, K, distance, *first,
-                cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, cfg.fit_pose_lr, self.elevation_range,
-                base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior,
-                self.fit_scale_axes,
-                cfg.fit_screen_steps, cfg.fit_starts, log_s,
-                cfg.fit_refine_steps, *fine, self.fit_residual)
+            c, fitted, fit_log_s, r = self.fit_from(coeff, base, log_s, starts, mask, K, distance,
+                                                    size, depth_samples)
             out.network_voxels, out.network_pose = out.voxels, out.pose()
             out.residual = self.fitted_residual(base, c, r)
             out.voxels = self.compose(out.residual).float()
@@ -503,6 +494,35 @@ class S3DNet(nn.Module):
                 out.fitted_scale = torch.exp(fit_log_s)
             out.fitted_pose = fitted
         return out
+
+    def fit_projections(self, size, depth_samples, H):
+        """The test-time fit's projections, ((size, depth samples) of its
+        main steps, (size, depth samples) of its refinement): the run's
+        ``size`` and ``depth_samples`` then ``[model] fit_size`` (at most, for
+        masks of H px) and ``fit_depth_samples`` with ``fit_refine_steps``,
+        else the latter for the whole fit."""
+        cfg = self.cfg
+        fine = (fit_silhouette_size(cfg.fit_size, size, H), cfg.fit_depth_samples or depth_samples)
+        return ((size, depth_samples) if cfg.fit_refine_steps else fine), fine
+
+    def fit_from(self, coeff, base, log_s, starts, mask, K, distance, size, depth_samples,
+                 pose_lr=None):
+        """The run's test-time fit (:func:`s3d_model.fitting.fit_from_starts`
+        with every ``[model] fit_*`` setting) of the network's coefficients
+        ``coeff`` (B, K), decoder part ``base`` and stretch ``log_s`` (B, 3)
+        or None, from ``starts`` (B, S); pose_lr: the pose's step size
+        instead of ``fit_pose_lr`` (0: held at the starts).  Returns (c, pose,
+        log_scale, r) as fit_from_starts (its winner left out)."""
+        cfg = self.cfg
+        first, fine = self.fit_projections(size, depth_samples, mask.shape[-1])
+        c, pose, _, fit_log_s, r = fit_from_starts(
+            self.compose, self.basis, coeff, starts, mask, K, distance, *first,
+            cfg.fit_steps, cfg.fit_prior, cfg.fit_lr,
+            cfg.fit_pose_lr if pose_lr is None else pose_lr, self.elevation_range,
+            base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior, self.fit_scale_axes,
+            cfg.fit_screen_steps, cfg.fit_starts, log_s, cfg.fit_refine_steps, *fine,
+            self.fit_residual)
+        return c, pose, fit_log_s, r
 
     def _fit_starts(self, out, errors, V, mask, K, distance, size, depth_samples):
         """The test-time fit's start poses (B, S) (``[model] fit_starts``): the

@@ -34,19 +34,11 @@ import torch
 
 from s3d_model.data import batches
 from s3d_model.evaluate import EvalError, open_subject
-from s3d_model.fitting import fit_from_starts, fit_to_mask, misfit, stretch
+from s3d_model.fitting import fit_from_starts, misfit, stretch
 from s3d_model.metrics import rotation_error_deg
-from s3d_model.projection import (at_silhouette_size, camera_translation, fit_silhouette_size,
-                                  project_silhouette)
+from s3d_model.projection import at_silhouette_size, camera_translation, project_silhouette
 
 BATCH = 16
-
-
-def _projections(model, record, mask):
-    """(first, fine): the fit's (size, depth samples) before and after its refinement."""
-    cfg, size, ds = model.cfg, record.silhouette_size, record.depth_samples
-    fine = (fit_silhouette_size(cfg.fit_size, size, mask.shape[-1]), cfg.fit_depth_samples or ds)
-    return ((size, ds) if cfg.fit_refine_steps else fine), fine
 
 
 def _true_shape_pose(model, starts, mask, K, distance, first, fine, voxels):
@@ -61,24 +53,16 @@ def _true_shape_pose(model, starts, mask, K, distance, first, fine, voxels):
     return pose["R"]
 
 
-def _true_pose_shape(model, rgb, mask, K, distance, first, fine, true_pose):
-    """V (B, N, N, N) of the fit's basis, stretch (and free residual) with the
-    pose held at ``true_pose``, from the network's answer, the run's steps."""
-    cfg = model.cfg
+def _true_pose_shape(model, rgb, mask, K, distance, size, depth_samples, true_pose):
+    """V (B, N, N, N) of the run's fit (:meth:`S3DNet.fit_from`) from the
+    network's answer with the pose held at ``true_pose``."""
     code = model.encode(rgb).float()
-    coeff, base, log_s = model.coefficients(code).float(), model._decoder_residual(code), \
-        model.log_scale(code)
-    kw = dict(pose_lr=0.0, base=base, per_area=cfg.fit_per_area, scale_lr=cfg.fit_scale_lr,
-              scale_prior=model.fit_scale_prior, scale_axes=model.fit_scale_axes,
-              scale_start=log_s, residual=model.fit_residual)
-    c, _, _, ls, r = fit_to_mask(model.compose, model.basis, coeff, true_pose, mask, K, distance,
-                                 *first, cfg.fit_steps, cfg.fit_prior, cfg.fit_lr, **kw)
-    if cfg.fit_refine_steps:
-        c, _, _, ls, r = fit_to_mask(model.compose, model.basis, c, true_pose, mask, K, distance,
-                                     *fine, cfg.fit_refine_steps, cfg.fit_prior, cfg.fit_lr, **kw,
-                                     scale_init=ls, residual_init=r)
+    base, log_s = model._decoder_residual(code), model.log_scale(code)
+    starts = {k: v[:, None] for k, v in true_pose.items()}
+    c, _, ls, r = model.fit_from(model.coefficients(code).float(), base, log_s, starts, mask, K,
+                                 distance, size, depth_samples, pose_lr=0.0)
     V = model.compose(model.fitted_residual(base, c, r)).float()
-    return V if ls is None else stretch(V, ls)
+    return stretch(V, ls)
 
 
 def _misfit(V, R, mask, K, distance, fine, per_area):
@@ -101,7 +85,7 @@ def oracles(run, data, split="train", fit=None, threshold=None, views=2, seed=0,
     acc = {k: [] for k in ("err_run", "err_true_shape", "misfit_run", "misfit_true_pose")}
     for idx in batches(len(v), BATCH):
         rgb, mask, K, R_gt = v.rgb[idx], v.mask[idx], v.K[idx], v.R[idx].float()
-        first, fine = _projections(model, sub.record, mask)
+        first, fine = model.fit_projections(size, ds, mask.shape[-1])
         with torch.no_grad():
             out = model.infer(rgb, mask, K, dist, size, ds, choices=(sil,))
             net = model.infer(rgb, mask, K, dist, size, ds, choices=(sil,), fit=False)
@@ -110,7 +94,7 @@ def oracles(run, data, split="train", fit=None, threshold=None, views=2, seed=0,
                                    v.voxels[v.model_index[idx]].float())
         true_pose = {"azimuth": v.azimuth[idx].float(), "elevation": v.elevation[idx].float(),
                      "R": R_gt}
-        V_true_pose = _true_pose_shape(model, rgb, mask, K, dist, first, fine, true_pose)
+        V_true_pose = _true_pose_shape(model, rgb, mask, K, dist, size, ds, true_pose)
         R_run = out.pose()["R"].float()
         with torch.no_grad():
             per_area = model.cfg.fit_per_area
