@@ -61,7 +61,7 @@ from .config import ConfigError, load_config
 from . import viz
 from .data import (DataError, ViewSet, batches, crop_views, dataset_info, load_views,
                    resolve_dataset_dir)
-from .network import S3DNet
+from .network import S3DNet, reprojection_choice
 from .projection import extrinsics, fit_silhouette_size, project_silhouette
 from .run import CHECKPOINT, RunError, RunRecord, load_run, run_dir_of, save_threshold
 
@@ -223,7 +223,7 @@ def predict_viewset(model, views, device, batch_size, distance, size, depth_samp
     ``R_gt``; with voxels ``gt_index`` (M,) into ``views.voxels``.
     bar: a tqdm advanced by each batch's views, or None.
     """
-    sil = "silhouette_meanshape" if model.cfg.pose_select_shape == "meanshape" else "silhouette"
+    sil = reprojection_choice(model.cfg)
     acc = {k: [] for k in ("occupancy", "occupancy_network", "azimuth", "elevation", "R",
                            "R_network", "hyp_R", "R_selector", "R_silhouette", "R_student",
                            "scale")}

@@ -213,11 +213,17 @@ the predicted V, or of the mean shape, best matches the input's mask; or
 the student head's pose (where the network has one)."""
 
 
+def reprojection_choice(cfg: ModelConfig) -> str:
+    """The re-projection choice (:data:`CHOICES`) of ``[model]
+    pose_select_shape``: by the mean shape's or the predicted V's silhouette."""
+    return "silhouette_meanshape" if cfg.pose_select_shape == "meanshape" else "silhouette"
+
+
 def test_time_choice(cfg: ModelConfig) -> str:
     """The choice (:data:`CHOICES`) of ``[model] pose_select`` / ``pose_select_shape``."""
     if cfg.pose_select in ("selector", "student"):
         return cfg.pose_select
-    return "silhouette_meanshape" if cfg.pose_select_shape == "meanshape" else "silhouette"
+    return reprojection_choice(cfg)
 
 
 @dataclass
@@ -555,8 +561,7 @@ class S3DNet(nn.Module):
         re-projection error of ``pose_select_shape``'s shape."""
         hyp = out.hypotheses
         B, m = hyp["azimuth"].shape
-        name = "silhouette" if self.cfg.pose_select_shape == "predicted" else \
-            "silhouette_meanshape"
+        name = reprojection_choice(self.cfg)
         order = self._reprojection_errors(errors, name, V, out.network_scale, hyp, mask, K,
                                           distance, size, depth_samples).argsort(1)
         if out.chosen in out.choices:  # a hypothesis: it is the first start already

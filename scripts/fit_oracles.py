@@ -36,6 +36,7 @@ from s3d_model.data import batches
 from s3d_model.evaluate import EvalError, open_subject
 from s3d_model.fitting import fit_from_starts, misfit, stretch
 from s3d_model.metrics import rotation_error_deg
+from s3d_model.network import reprojection_choice
 from s3d_model.projection import at_silhouette_size, camera_translation, project_silhouette
 
 BATCH = 16
@@ -81,7 +82,7 @@ def oracles(run, data, split="train", fit=None, threshold=None, views=2, seed=0,
         raise EvalError(f"{run}: the run has no test-time fit (fit_steps = 0); give --fit")
     model.eval()
     dist, size, ds = sub.distance, sub.record.silhouette_size, sub.record.depth_samples
-    sil = "silhouette_meanshape" if model.cfg.pose_select_shape == "meanshape" else "silhouette"
+    sil = reprojection_choice(model.cfg)
     acc = {k: [] for k in ("err_run", "err_true_shape", "misfit_run", "misfit_true_pose")}
     for idx in batches(len(v), BATCH):
         rgb, mask, K, R_gt = v.rgb[idx], v.mask[idx], v.K[idx], v.R[idx].float()
