@@ -218,6 +218,20 @@ class ModelConfig(_Config):
     """Weight of mean(r^2) on the fit's free residual r
     (``fit_residual_size``): it keeps the residual to what the mask asks
     for, where the basis cannot follow it."""
+    fit_warp_size: int = setting(0, 0, 16, kind=int)
+    """A coarse warp in the test-time fit: a lattice of this many points a
+    side, corner to corner of the cube, each with a displacement along x,
+    y and z, read trilinearly and applied to the (stretched) V
+    (:func:`s3d_model.fitting.warp`), fitted with the coefficients.  Unlike
+    the free residual it moves the shape's parts instead of adding
+    occupancy (a back leaning further, a seat set lower), so thin parts stay
+    thin.  0 = off."""
+    fit_warp_lr: float = setting(0.005, 1e-6, 10.0)
+    """Adam's step size for the fit's warp (``fit_warp_size``), in object
+    units (the cube's side is 1)."""
+    fit_warp_prior: float = setting(1.0, 0.0, 1e6)
+    """Weight of mean(w^2) on the fit's warp displacements w
+    (``fit_warp_size``), object units squared."""
     fit_scale_axes: str = setting("xyz", choices=("xyz", "width", "auto"))
     """The stretch of ``fit_scale_lr``: ``xyz``, a scale per axis; ``width``,
     one scale for x and z and one for y (height), so that the depth one

@@ -321,7 +321,8 @@ FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts",
             "fit_azimuth_starts", "fit_screen_steps", "fit_pose_lr",
             "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes",
             "fit_size", "fit_depth_samples", "fit_refine_steps",
-            "fit_residual_size", "fit_residual_lr", "fit_residual_prior")
+            "fit_residual_size", "fit_residual_lr", "fit_residual_prior",
+            "fit_warp_size", "fit_warp_lr", "fit_warp_prior")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -989,6 +990,10 @@ def _fit_line(r) -> str:
         g = r["fit_residual_size"]
         pose += (f", a free {g}×{g}×{g} residual beside the basis (step "
                  f"{r['fit_residual_lr']:g}, prior {r['fit_residual_prior']:g})")
+    if r.get("fit_warp_size"):
+        g = r["fit_warp_size"]
+        pose += (f", V warped by a {g}×{g}×{g} lattice of displacements (step "
+                 f"{r['fit_warp_lr']:g}, prior {r['fit_warp_prior']:g})")
     if r.get("fit_size") or r.get("fit_depth_samples"):
         fine = (f"silhouettes at {r.get('fit_px') or r.get('fit_size') or 'the run’s'} px and "
                 f"{r.get('fit_depth_samples') or 'the run’s'} samples a ray")

@@ -15,17 +15,21 @@ against a mug's many.  With a scale step size the fit also stretches V
 along each object axis (:func:`stretch`, with its own prior on the log
 scales): the basis spans the catalogue's proportions only, and a stretch
 lets a taller, thinner or squatter object than any there be followed
-further.  Every image is fitted on its own (the loss is a sum over images,
+further; with a warp (:func:`warp`, a coarse lattice of displacements) the
+fit can also move parts (lean a back, lower a seat) that neither the basis
+nor a stretch makes.  Every image is fitted on its own (the loss is a sum over images,
 so an image's answer does not depend on the batch it came in).
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 
-from .projection import (at_silhouette_size, camera_translation, project_silhouette,
-                         rotation_from_angles)
+from .projection import (at_silhouette_size, camera_translation, displacement_at,
+                         project_silhouette, rotation_from_angles)
 
 MIN_AREA = 1e-3
 """Floor of a mask's area (share of the image) in the per-area data term:
@@ -54,6 +58,44 @@ def stretch(V, log_scale):
     grid = F.affine_grid(theta, (len(V), 1, *V.shape[1:]), align_corners=False)
     return F.grid_sample(V[:, None], grid.to(V.dtype), mode="bilinear", padding_mode="zeros",
                          align_corners=False)[:, 0]
+
+
+def warp(V, w):
+    """V (B, N, N, N) in [0, 1], indexed [x, y, z], warped by the coarse
+    displacement lattice w (B, 3, G, G, G) (object units along x, y, z, G
+    points a side from corner to corner of the cube,
+    :func:`s3d_model.projection.displacement_at`): V'(p) = V(p - D(p)),
+    trilinear, zero where p - D(p) leaves the cube.  w = 0 gives V exactly.
+    What :func:`s3d_model.projection.project_silhouette` projects with its
+    ``warp`` (of V already stretched: ``warp(stretch(V, s), w)``)."""
+    n = V.shape[-1]
+    eye = torch.eye(3, 4, dtype=V.dtype, device=V.device).expand(len(V), 3, 4)
+    grid = F.affine_grid(eye, (len(V), 1, n, n, n), align_corners=False)   # 2 * (z, y, x)
+    grid = grid - displacement_at(w, grid)
+    return F.grid_sample(V[:, None], grid, mode="bilinear", padding_mode="zeros",
+                         align_corners=False)[:, 0]
+
+
+class Fit(NamedTuple):
+    """What a fit to the mask returns, every tensor detached."""
+
+    c: torch.Tensor
+    """(B, K) float32 basis coefficients."""
+    pose: dict
+    """``azimuth`` (in [0, 360)), ``elevation`` (B,) degrees, ``cos``,
+    ``sin`` (B,) and ``R`` (B, 3, 3) where the pose was fitted; else the
+    start pose as given."""
+    loss: torch.Tensor
+    """(B,) each image's objective at the end (data term + prior terms)."""
+    log_scale: torch.Tensor
+    """(B, 3) the log scales along x, y, z (the start's, or zeros, where
+    the stretch is not fitted)."""
+    residual: torch.Tensor | None = None
+    """(B, G, G, G) the free residual (:func:`coarse_residual`), or None."""
+    warp: torch.Tensor | None = None
+    """(B, 3, G, G, G) the displacement lattice (:func:`warp`), or None."""
+    winner: torch.Tensor | None = None
+    """(B,) long: :func:`fit_from_starts`' index of the start kept, else None."""
 
 
 WIDTH_COUPLING_MIN = 0.5
@@ -111,7 +153,8 @@ def _coupled(coupling: float | None) -> bool:
 def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, depth_samples,
                 steps, prior, lr, pose_lr=0.0, elevation_range=None, base=None,
                 per_area=False, scale_lr=0.0, scale_prior=0.0, scale_axes="xyz",
-                scale_start=None, scale_init=None, residual=None, residual_init=None):
+                scale_start=None, scale_init=None, residual=None, residual_init=None,
+                warp=None, warp_init=None) -> Fit:
     """Basis coefficients (and a pose) fitted to each image's mask.
 
     compose: dV (B, N, N, N) -> V (B, N, N, N) in [0, 1] (the network's
@@ -137,17 +180,14 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     (an earlier fit's, which this one goes on from), or None; residual:
     (size G, step size, prior weight) of a free residual r (B, G, G, G)
     fitted beside c (:func:`coarse_residual`: upsampled and added to dV,
-    with ``prior`` * mean(r^2)), or None; residual_init: (B, G, G, G) the
-    r to start from (an earlier fit's), or None: zeros.
+    with ``prior`` * mean(r^2)), or None; warp: the same of a displacement
+    lattice w (B, 3, G, G, G) (:func:`warp`: V, stretched, warped by it,
+    with ``prior`` * mean(w^2)), or None; residual_init, warp_init: r and w
+    to start from (an earlier fit's), or None: zeros.
 
-    Returns (c (B, K), pose, loss (B,), log_scale (B, 3), r (B, G, G, G) or
-    None): c float32; with
-    ``pose_lr`` > 0 the fitted ``cos``, ``sin``, ``azimuth`` (in [0, 360)),
-    ``elevation`` (B,) and ``R`` (B, 3, 3), else ``pose`` as given; each
-    image's objective at the end (data term + prior terms); the fitted log
-    scales along x, y, z (``scale_start``, or zeros, without ``scale_lr``).  Everything detached.  Runs with gradients even inside
-    ``torch.no_grad()``; only c, the angles and the log scales are
-    optimised, never a weight of the network.
+    Returns a :class:`Fit` (``winner`` None).  Runs with gradients even
+    inside ``torch.no_grad()``; only c, the angles, the log scales and the
+    free parts are optimised, never a weight of the network.
     """
     n = round(basis.shape[1] ** (1 / 3))
     with torch.enable_grad():
@@ -160,10 +200,11 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
         free, moved, log_scales = _log_scales(len(c), scale_axes, scale_lr, scale_start, c,
                                               scale_init)
         stretched = scale_lr > 0 or scale_start is not None
-        r = _free_residual(len(c), residual, residual_init, c)
+        r = _free_part(len(c), residual, (), residual_init, c)
+        w = _free_part(len(c), warp, (3,), warp_init, c)
         opt = torch.optim.Adam([{"params": ps, "lr": rate} for ps, rate in (
-            ([c], lr), ([r], residual and residual[1]), ([az, el], pose_lr), ([free], scale_lr))
-            if ps[0] is not None and rate])
+            ([c], lr), ([r], residual and residual[1]), ([w], warp and warp[1]),
+            ([az, el], pose_lr), ([free], scale_lr)) if ps[0] is not None and rate])
 
         def objective():
             dv = (c @ basis).reshape(-1, n, n, n)
@@ -172,22 +213,23 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
             V = compose(dv if base is None else base.detach() + dv)
             log_s = log_scales()
             R = rotation_from_angles(az, el) if pose_lr > 0 else pose["R"].detach().float()
-            # the stretch read at the rays' samples: no grid resampled per step
+            # the stretch and the warp read at the rays' samples: no grid resampled per step
             sil = project_silhouette(V, K_s, R, t, size, depth_samples,
-                                     scale=torch.exp(log_s) if stretched else None)
-            loss = (misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
-                    + scale_prior * (moved() ** 2).mean(-1))
-            return loss if r is None else loss + residual[2] * (r ** 2).mean((-1, -2, -3))
+                                     scale=torch.exp(log_s) if stretched else None, warp=w)
+            return (misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
+                    + scale_prior * (moved() ** 2).mean(-1)
+                    + _free_prior(r, residual) + _free_prior(w, warp))
 
         _descend(objective, opt, steps, el if pose_lr > 0 else None, elevation_range)
         with torch.no_grad():
             final = objective()
             log_s = log_scales()
-    r = None if r is None else r.detach()
+    parts = (None if r is None else r.detach(), None if w is None else w.detach())
     if pose_lr <= 0:
-        return c.detach(), pose, final, log_s.detach(), r
+        return Fit(c.detach(), pose, final, log_s.detach(), *parts)
     az, el = torch.remainder(az.detach(), 360.0), el.detach()
-    return c.detach(), _pose(az, el, rotation_from_angles(az, el)), final, log_s.detach(), r
+    return Fit(c.detach(), _pose(az, el, rotation_from_angles(az, el)), final, log_s.detach(),
+               *parts)
 
 
 def _descend(objective, opt, steps, el, elevation_range):
@@ -210,13 +252,19 @@ def coarse_residual(r, n):
     return F.interpolate(r[:, None], size=(n, n, n), mode="trilinear", align_corners=False)[:, 0]
 
 
-def _free_residual(B, residual, init, like):
-    """The fit's free residual parameter (B, G, G, G), or None (off)."""
-    if residual is None or residual[0] <= 0:
+def _free_part(B, spec, lead, init, like):
+    """A free part of the fit (B, *lead, G, G, G) for spec (size G, step
+    size, prior), zeros or ``init``; None where spec is None or G is 0."""
+    if spec is None or spec[0] <= 0:
         return None
-    g = int(residual[0])
-    r = like.new_zeros(B, g, g, g) if init is None else init.detach().float().clone()
-    return r.requires_grad_(True)
+    g = int(spec[0])
+    x = like.new_zeros(B, *lead, g, g, g) if init is None else init.detach().float().clone()
+    return x.requires_grad_(True)
+
+
+def _free_prior(x, spec):
+    """spec's prior weight * mean(x^2) per image (B,), or 0 without the part."""
+    return 0.0 if x is None else spec[2] * (x ** 2).reshape(len(x), -1).mean(-1)
 
 
 def _log_scales(B, scale_axes, scale_lr, scale_start, like, scale_init=None):
@@ -251,7 +299,7 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
                     base=None, per_area=False, scale_lr=0.0, scale_prior=0.0,
                     scale_axes="xyz", screen_steps=0, keep=0, scale_start=None,
                     refine_steps=0, refine_size=None, refine_depth_samples=None,
-                    residual=None):
+                    residual=None, warp=None) -> Fit:
     """:func:`fit_to_mask` from S start poses per image, keeping for each
     image the start whose fit ends with the lowest objective.
 
@@ -265,12 +313,12 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
     refine_depth_samples: with refine_steps > 0, every fitted start goes on
     that many steps with silhouettes at refine_size pixels and
     refine_depth_samples a ray (a finer projection than ``size``'s), and
-    the objective there chooses among them; residual: :func:`fit_to_mask`'s
-    free residual (size, step size, prior), or None.  Returns (c (B, K),
-    pose (B,), winner (B,) long index into S, log_scale (B, 3), r (B, G, G,
-    G) or None); pose has ``cos``,
-    ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3).  With S = 1
-    this is :func:`fit_to_mask` from that start.
+    the objective there chooses among them; residual, warp:
+    :func:`fit_to_mask`'s free parts (size, step size, prior), or None.
+    Returns the kept start's :class:`Fit` per image, pose with ``cos``,
+    ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3) and
+    ``winner`` its (B,) index into S.  With S = 1 this is
+    :func:`fit_to_mask` from that start.
     """
     B, S = starts["azimuth"].shape
     args = (prior, lr, pose_lr, elevation_range)
@@ -287,21 +335,25 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
                 for k in ("azimuth", "elevation", "R")}
         return fit_to_mask(compose, basis, rep(coefficients, s), flat, rep(mask, s), rep(K, s),
                            distance, size, depth_samples, n_steps, *args, rep(base, s), *rest,
-                           rep(scale_start, s), residual=residual)
+                           rep(scale_start, s), residual=residual, warp=warp)
 
     index = torch.arange(S, device=starts["azimuth"].device).expand(B, S)
     if screen_steps > 0 and 0 < keep < S:
-        screened = run(index, screen_steps)[2].reshape(B, S)
+        screened = run(index, screen_steps).loss.reshape(B, S)
         index = screened.argsort(dim=1, stable=True)[:, :keep].sort(1).values
-    c, pose, final, log_s, r = run(index, steps)
+    fit = run(index, steps)
     if refine_steps > 0:
         s = index.shape[1]
-        c, pose, final, log_s, r = fit_to_mask(
-            compose, basis, c, pose, rep(mask, s), rep(K, s), distance, refine_size,
+        fit = fit_to_mask(
+            compose, basis, fit.c, fit.pose, rep(mask, s), rep(K, s), distance, refine_size,
             refine_depth_samples, refine_steps, *args, rep(base, s), *rest,
-            rep(scale_start, s), log_s, residual, r)
-    best = final.reshape(B, index.shape[1]).argmin(1)
+            rep(scale_start, s), fit.log_scale, residual, fit.residual, warp, fit.warp)
+    best = fit.loss.reshape(B, index.shape[1]).argmin(1)
     pick = torch.arange(B, device=best.device) * index.shape[1] + best
     winner = index[torch.arange(B, device=best.device), best]
-    return (c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]),
-            winner, log_s[pick], None if r is None else r[pick])
+    pose = fit.pose
+
+    def kept(x):
+        return None if x is None else x[pick]
+    return Fit(fit.c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]),
+               fit.loss[pick], fit.log_scale[pick], kept(fit.residual), kept(fit.warp), winner)

@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .fitting import coarse_residual, fit_from_starts, scale_axes, scale_prior, stretch
+from .fitting import coarse_residual, fit_from_starts, scale_axes, scale_prior, stretch, warp
 from .projection import (at_silhouette_size, camera_translation, fit_silhouette_size,
                          project_silhouette, rotation_from_angles, rotation_from_cos_sin)
 
@@ -490,16 +490,26 @@ class S3DNet(nn.Module):
         if fit and cfg.fit_steps and coeff is not None and mask is not None and K is not None \
                 and distance is not None:
             starts = self._fit_starts(out, errors, V, mask, K, distance, size, depth_samples)
-            c, fitted, fit_log_s, r = self.fit_from(coeff, base, log_s, starts, mask, K, distance,
-                                                    size, depth_samples)
+            fit = self.fit_from(coeff, base, log_s, starts, mask, K, distance, size,
+                                depth_samples)
             out.network_voxels, out.network_pose = out.voxels, out.pose()
-            out.residual = self.fitted_residual(base, c, r)
-            out.voxels = self.compose(out.residual).float()
+            out.residual = self.fitted_residual(base, fit.c, fit.residual)
+            out.voxels = self.fitted_voxels(base, fit, log_s is not None)
             if cfg.fit_scale_lr > 0 or log_s is not None:
-                out.voxels = stretch(out.voxels, fit_log_s)
-                out.fitted_scale = torch.exp(fit_log_s)
-            out.fitted_pose = fitted
+                out.fitted_scale = torch.exp(fit.log_scale)
+            out.fitted_pose = fit.pose
         return out
+
+    def fitted_voxels(self, base, fit, stretched=True):
+        """V (B, N, N, N) in [0, 1] of a fit's answer (a
+        :class:`~s3d_model.fitting.Fit` from the decoder's part ``base``):
+        composed, stretched by its log scales where the fit or the network
+        stretches (``[model] fit_scale_lr``, or ``stretched``: the network's
+        own stretch), warped by its lattice where it has one."""
+        V = self.compose(self.fitted_residual(base, fit.c, fit.residual)).float()
+        if self.cfg.fit_scale_lr > 0 or stretched:
+            V = stretch(V, fit.log_scale)
+        return V if fit.warp is None else warp(V, fit.warp)
 
     def fit_projections(self, size, depth_samples, H):
         """The test-time fit's projections, ((size, depth samples) of its
@@ -517,18 +527,17 @@ class S3DNet(nn.Module):
         with every ``[model] fit_*`` setting) of the network's coefficients
         ``coeff`` (B, K), decoder part ``base`` and stretch ``log_s`` (B, 3)
         or None, from ``starts`` (B, S); pose_lr: the pose's step size
-        instead of ``fit_pose_lr`` (0: held at the starts).  Returns (c, pose,
-        log_scale, r) as fit_from_starts (its winner left out)."""
+        instead of ``fit_pose_lr`` (0: held at the starts).  Returns
+        fit_from_starts' :class:`~s3d_model.fitting.Fit`."""
         cfg = self.cfg
         first, fine = self.fit_projections(size, depth_samples, mask.shape[-1])
-        c, pose, _, fit_log_s, r = fit_from_starts(
+        return fit_from_starts(
             self.compose, self.basis, coeff, starts, mask, K, distance, *first,
             cfg.fit_steps, cfg.fit_prior, cfg.fit_lr,
             cfg.fit_pose_lr if pose_lr is None else pose_lr, self.elevation_range,
             base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior, self.fit_scale_axes,
             cfg.fit_screen_steps, cfg.fit_starts, log_s, cfg.fit_refine_steps, *fine,
-            self.fit_residual)
-        return c, pose, fit_log_s, r
+            self.fit_residual, self.fit_warp)
 
     def _fit_starts(self, out, errors, V, mask, K, distance, size, depth_samples):
         """The test-time fit's start poses (B, S) (``[model] fit_starts``): the
@@ -578,6 +587,13 @@ class S3DNet(nn.Module):
         c = self.cfg
         return (c.fit_residual_size, c.fit_residual_lr, c.fit_residual_prior) \
             if c.fit_residual_size else None
+
+    @property
+    def fit_warp(self):
+        """The test-time fit's warp, (size, step size, prior) of ``[model]
+        fit_warp_*`` for :func:`s3d_model.fitting.fit_to_mask`, or None (off)."""
+        c = self.cfg
+        return (c.fit_warp_size, c.fit_warp_lr, c.fit_warp_prior) if c.fit_warp_size else None
 
     def fitted_residual(self, base, c, r=None):
         """dV (B, N, N, N) of a fit's answer: the decoder's part ``base`` (or

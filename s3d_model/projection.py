@@ -185,12 +185,25 @@ def _sample_grid(voxels, grid):
     return occ.reshape(B, *lead)
 
 
+def displacement_at(warp, grid):
+    """A coarse displacement lattice read at sample points, in grid order and
+    scale: warp (B, 3, G, G, G) object-unit displacements along (x, y, z) at
+    G points a side from corner to corner of the cube, indexed [x, y, z]
+    like the voxels; grid (B, ..., 3) points as 2 * (z, y, x).  Returns (B,
+    ..., 3) the trilinear displacement there, also as 2 * (z, y, x) (the
+    lattice's edge beyond the cube).  Differentiable in both."""
+    B, lead = grid.shape[0], grid.shape[1:-1]
+    d = F.grid_sample(warp.to(grid.dtype), grid.reshape(B, 1, 1, -1, 3), mode="bilinear",
+                      padding_mode="border", align_corners=True)        # (B, 3, 1, 1, P)
+    return 2.0 * d.reshape(B, 3, -1).transpose(1, 2).flip(-1).reshape(B, *lead, 3)
+
+
 RAYS = ("max", "drc")
 """How a ray's samples make its silhouette value (:func:`project_silhouette`)."""
 
 
 def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=None, ray="max",
-                       scale=None):
+                       scale=None, warp=None):
     """Differentiable silhouettes of voxel grids.
 
     voxels: (B, N, N, N) float occupancy in [0, 1], indexed [i, j, k] <->
@@ -210,6 +223,10 @@ def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=
       this much along x, y, z (:func:`s3d_model.fitting.stretch`: each sample
       point p reads V at p / scale, zero outside the cube) without resampling
       the grid.
+    warp: (B, 3, G, G, G) or None: project V warped by this coarse
+      displacement lattice (:func:`displacement_at`; each sample point p
+      reads V at p - D(p), then divided by ``scale``: the warp of the
+      stretched V, :func:`s3d_model.fitting.warp`) without resampling the grid.
     Returns (B, H, W) in [0, 1] (0 for rays that miss the cube).
     Differentiable w.r.t. voxels, K, R, t.
     """
@@ -219,10 +236,11 @@ def project_silhouette(voxels, K, R, t, image_size, depth_samples, chunk_pixels=
         raise ValueError(f"project_silhouette: ray {ray!r} is not one of {', '.join(RAYS)}")
     with torch.autocast(device_type=voxels.device.type, enabled=False):
         return _project(voxels, K, R, t, int(image_size), int(depth_samples), chunk_pixels, ray,
-                        scale)
+                        scale, warp)
 
 
-def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels, ray, scale=None):
+def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels, ray, scale=None,
+             warp=None):
     if voxels.dtype not in (torch.float32, torch.float64):
         voxels = voxels.float()
     B = voxels.shape[0]
@@ -240,6 +258,8 @@ def _project(voxels, K, R, t, image_size, depth_samples, chunk_pixels, ray, scal
         # Points straight in grid_sample's order and scale: 2 * (z, y, x).
         o_g, d_g = 2.0 * origin.flip(-1), 2.0 * d.flip(-1)
         grid = o_g[:, None, None, :] + s[..., None] * d_g[:, :, None, :]  # (B, p, S, 3)
+        if warp is not None:
+            grid = grid - displacement_at(warp, grid)
         if scale is not None:
             grid = grid / scale.to(dtype).flip(-1)[:, None, None, :]
         occ = _sample_grid(voxels, grid)

@@ -34,7 +34,7 @@ import torch
 
 from s3d_model.data import batches
 from s3d_model.evaluate import EvalError, open_subject
-from s3d_model.fitting import fit_from_starts, misfit, stretch
+from s3d_model.fitting import fit_from_starts, misfit
 from s3d_model.metrics import rotation_error_deg
 from s3d_model.network import reprojection_choice
 from s3d_model.projection import at_silhouette_size, camera_translation, project_silhouette
@@ -46,12 +46,11 @@ def _true_shape_pose(model, starts, mask, K, distance, first, fine, voxels):
     """The fit's pose from ``starts`` with V held at the true ``voxels`` (B, N, N, N)."""
     cfg = model.cfg
     n3 = voxels[0].numel()
-    _, pose, *_ = fit_from_starts(
+    return fit_from_starts(
         lambda r: r.clamp(0, 1), voxels.new_zeros(1, n3), voxels.new_zeros(len(voxels), 1),
         starts, mask, K, distance, *first, cfg.fit_steps, 0.0, cfg.fit_lr, cfg.fit_pose_lr,
         model.elevation_range, voxels, cfg.fit_per_area, 0.0, 0.0, "xyz",
-        cfg.fit_screen_steps, cfg.fit_starts, None, cfg.fit_refine_steps, *fine)
-    return pose["R"]
+        cfg.fit_screen_steps, cfg.fit_starts, None, cfg.fit_refine_steps, *fine).pose["R"]
 
 
 def _true_pose_shape(model, rgb, mask, K, distance, size, depth_samples, true_pose):
@@ -60,10 +59,9 @@ def _true_pose_shape(model, rgb, mask, K, distance, size, depth_samples, true_po
     code = model.encode(rgb).float()
     base, log_s = model._decoder_residual(code), model.log_scale(code)
     starts = {k: v[:, None] for k, v in true_pose.items()}
-    c, _, ls, r = model.fit_from(model.coefficients(code).float(), base, log_s, starts, mask, K,
-                                 distance, size, depth_samples, pose_lr=0.0)
-    V = model.compose(model.fitted_residual(base, c, r)).float()
-    return stretch(V, ls)
+    fit = model.fit_from(model.coefficients(code).float(), base, log_s, starts, mask, K,
+                         distance, size, depth_samples, pose_lr=0.0)
+    return model.fitted_voxels(base, fit)
 
 
 def _misfit(V, R, mask, K, distance, fine, per_area):

@@ -58,14 +58,14 @@ def test_the_fit_stretches_a_shape_the_basis_cannot_bend_to_the_mask():
                               camera_translation(1, 2.0), 64, 64)
     args = (lambda dv: box + dv, torch.zeros(1, n ** 3), torch.zeros(1, 1), pose, mask, K, 2.0,
             size, 64, 150, 0.0, 0.05)
-    _, _, held, log_s0, _ = fit_to_mask(*args, per_area=True)
-    _, _, fitted, log_s, _ = fit_to_mask(*args, per_area=True, scale_lr=0.05)
+    held, log_s0 = fit_to_mask(*args, per_area=True)[2:4]
+    fitted, log_s = fit_to_mask(*args, per_area=True, scale_lr=0.05)[2:4]
     assert torch.equal(log_s0, torch.zeros(1, 3))
     assert float(fitted) < 0.25 * float(held)
     s = torch.exp(log_s)[0]
     assert float(s[1]) > 1.3 and float(s[0]) < 0.85 and float(s[2]) < 0.85
     # In width and height: x and z share one scale, and it still follows.
-    _, _, tied, log_w, _ = fit_to_mask(*args, per_area=True, scale_lr=0.05, scale_axes="width")
+    tied, log_w = fit_to_mask(*args, per_area=True, scale_lr=0.05, scale_axes="width")[2:4]
     assert float(log_w[0, 0]) == float(log_w[0, 2]) and float(tied) < 0.25 * float(held)
     assert float(torch.exp(log_w)[0, 1]) > 1.3
 
@@ -114,9 +114,11 @@ def test_the_fits_free_residual_adds_a_part_the_basis_does_not_span():
     mask = project_silhouette(target, K, pose["R"], camera_translation(1, 2.0), 64, 64)
     args = (lambda dv: (box + dv).clamp(0, 1), torch.zeros(1, n ** 3), torch.zeros(1, 1), pose,
             mask, K, 2.0, 32, 64, 150, 0.0, 0.05)
-    *_, plain, _, none = fit_to_mask(*args, per_area=True)
-    assert none is None
-    *_, free, _, r = fit_to_mask(*args, per_area=True, residual=(8, 0.05, 0.1))
+    plain = fit_to_mask(*args, per_area=True)
+    assert plain.residual is None and plain.warp is None and plain.winner is None
+    plain = plain.loss
+    fit = fit_to_mask(*args, per_area=True, residual=(8, 0.05, 0.1))
+    free, r = fit.loss, fit.residual
     assert r.shape == (1, 8, 8, 8)
     assert float(free) < 0.3 * float(plain)
     # the residual grows where the block is (spread along the rays that see
@@ -125,5 +127,62 @@ def test_the_fits_free_residual_adds_a_part_the_basis_does_not_span():
     assert float(up[12:20, 18:26, 12:20].mean()) > 0.15
     assert float(up[:, :6].abs().mean()) < 0.05
     # and a strong prior holds it at zero
-    *_, held, _, r0 = fit_to_mask(*args, per_area=True, residual=(8, 0.05, 1e5))
+    f0 = fit_to_mask(*args, per_area=True, residual=(8, 0.05, 1e5))
+    held, r0 = f0.loss, f0.residual
     assert float(r0.abs().max()) < 1e-3 and float(held) > 0.9 * float(plain)
+
+
+def _leaning_box(n=32, lean=6):
+    """A box whose upper half is moved ``lean`` cells along z: a part the
+    box's basis cannot make.  (box, target) (1, n, n, n)."""
+    box = torch.zeros(1, n, n, n)
+    box[0, 10:22, 8:24, 10:22] = 1.0
+    target = torch.zeros_like(box)
+    target[0, 10:22, 8:16, 10:22] = 1.0
+    target[0, 10:22, 16:24, 10 + lean:22 + lean] = 1.0
+    return box, target
+
+
+def test_a_zero_warp_is_no_warp_and_the_projection_reads_the_warped_grid():
+    from s3d_model.fitting import warp
+    box, _ = _leaning_box()
+    K = intrinsics(64, 40.0)[None]
+    R = rotation_from_angles(torch.tensor([60.0]), torch.tensor([20.0]))
+    t = camera_translation(1, 2.0)
+    zero = torch.zeros(1, 3, 3, 3, 3)
+    assert torch.allclose(warp(box, zero), box, atol=1e-5)
+    plain = project_silhouette(box, K, R, t, 64, 64)
+    assert torch.allclose(project_silhouette(box, K, R, t, 64, 64, warp=zero), plain, atol=1e-5)
+    # the top of the lattice moved 0.15 along z: the projection of the warp
+    # equals the projection of the warped grid, and both differ from the box's
+    w = zero.clone()
+    w[:, 2, :, 2] = 0.15
+    warped = project_silhouette(box, K, R, t, 64, 64, warp=w)
+    assert float((warped - plain).abs().mean()) > 0.01
+    resampled = project_silhouette(warp(box, w), K, R, t, 64, 64)
+    assert float((warped - resampled).abs().mean()) < 0.01
+    # with a stretch: the warp of the stretched grid
+    s = torch.tensor([[1.2, 0.8, 1.0]])
+    both = project_silhouette(box, K, R, t, 64, 64, scale=s, warp=w)
+    assert float((both - project_silhouette(warp(stretch(box, torch.log(s)), w), K, R, t, 64, 64)
+                  ).abs().mean()) < 0.01
+
+
+def test_the_fits_warp_moves_a_part_the_basis_does_not_and_a_strong_prior_holds_it():
+    box, target = _leaning_box()
+    n = box.shape[-1]
+    K = intrinsics(64, 40.0)[None]
+    pose = {"azimuth": torch.tensor([80.0]), "elevation": torch.tensor([15.0])}
+    pose["R"] = rotation_from_angles(pose["azimuth"], pose["elevation"])
+    mask = project_silhouette(target, K, pose["R"], camera_translation(1, 2.0), 64, 64)
+    args = (lambda dv: (box + dv).clamp(0, 1), torch.zeros(1, n ** 3), torch.zeros(1, 1), pose,
+            mask, K, 2.0, 32, 64, 150, 0.0, 0.05)
+    plain = fit_to_mask(*args, per_area=True).loss
+    fit = fit_to_mask(*args, per_area=True, warp=(3, 0.01, 0.1))
+    assert fit.warp.shape == (1, 3, 3, 3, 3)
+    assert float(fit.loss) < 0.3 * float(plain)
+    # the top layer of the lattice moved along +z, the bottom stayed
+    dz = fit.warp[0, 2]
+    assert float(dz[:, 2].mean()) > 0.05 and float(dz[:, 0].mean()) < float(dz[:, 2].mean()) / 2
+    held = fit_to_mask(*args, per_area=True, warp=(3, 0.01, 1e5))
+    assert float(held.warp.abs().max()) < 1e-3 and float(held.loss) > 0.9 * float(plain)
