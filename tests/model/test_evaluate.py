@@ -265,7 +265,8 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     fit = tmp_path / "fit.toml"
     # 48 does not divide the 64-px masks: the fit takes the largest size that does
     fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\nfit_starts = 3\n'
-                   'fit_size = 48\nfit_refine_steps = 2\n')
+                   'fit_size = 48\nfit_refine_steps = 2\nfit_residual_size = 2\n'
+                   'fit_warp_size = 2\nfit_warp_prior = 10.0\n')
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "fit",
                       "--fit", fit, "--device", "cpu", "--no-pictures")
     assert code == 0, text
@@ -279,6 +280,10 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     md = (tmp_path / "fit" / "report.md").read_text()
     assert "Test-time fit to each input's mask" in md and "silhouettes at 32 px" in md
     assert "fitted to the mask (5 steps, 2 more at 32 px)" in md   # the tables' row
+    # both free parts of the fit, carried into its refinement, and said so
+    assert rep["fit_residual_size"] == 2 and rep["fit_warp_size"] == 2
+    assert "a free 2×2×2 residual beside the basis" in md
+    assert "V warped by a 2×2×2 lattice of displacements (step 0.005, prior 10)" in md
     assert f"Protocol: {rep['views_per_instance']} test view" in md
     # smoke's "auto" axes, resolved by the run's own width coupling, said in both reports
     run = load_checkpoint(smoke_run / CHECKPOINT)["run"]
