@@ -99,6 +99,19 @@ def test_the_stretch_prior_is_weak_where_the_categorys_depth_follows_its_width()
     assert scale_prior("width", WIDTH_COUPLING_MIN - 0.5, strong, weak) == weak
 
 
+def _box_fit(box, target, azimuth, elevation):
+    """fit_to_mask's positional arguments for fitting ``box`` (1, n, n, n),
+    which its one zero mode cannot change, to the 64-px mask of ``target``
+    seen from (azimuth, elevation) degrees: 150 steps at 32 px, no prior."""
+    n = box.shape[-1]
+    K = intrinsics(64, 40.0)[None]
+    pose = {"azimuth": torch.tensor([azimuth]), "elevation": torch.tensor([elevation])}
+    pose["R"] = rotation_from_angles(pose["azimuth"], pose["elevation"])
+    mask = project_silhouette(target, K, pose["R"], camera_translation(1, 2.0), 64, 64)
+    return (lambda dv: (box + dv).clamp(0, 1), torch.zeros(1, n ** 3), torch.zeros(1, 1), pose,
+            mask, K, 2.0, 32, 64, 150, 0.0, 0.05)
+
+
 def test_the_fits_free_residual_adds_a_part_the_basis_does_not_span():
     # The basis cannot move the box (one zero mode); the mask has a block on
     # top of it, which only the free residual can add.
@@ -108,12 +121,7 @@ def test_the_fits_free_residual_adds_a_part_the_basis_does_not_span():
     box[0, 10:22, 8:18, 10:22] = 1.0
     target = box.clone()
     target[0, 12:20, 18:26, 12:20] = 1.0
-    K = intrinsics(64, 40.0)[None]
-    pose = {"azimuth": torch.tensor([30.0]), "elevation": torch.tensor([20.0])}
-    pose["R"] = rotation_from_angles(pose["azimuth"], pose["elevation"])
-    mask = project_silhouette(target, K, pose["R"], camera_translation(1, 2.0), 64, 64)
-    args = (lambda dv: (box + dv).clamp(0, 1), torch.zeros(1, n ** 3), torch.zeros(1, 1), pose,
-            mask, K, 2.0, 32, 64, 150, 0.0, 0.05)
+    args = _box_fit(box, target, 30.0, 20.0)
     plain = fit_to_mask(*args, per_area=True)
     assert plain.residual is None and plain.warp is None and plain.winner is None
     plain = plain.loss
@@ -170,13 +178,7 @@ def test_a_zero_warp_is_no_warp_and_the_projection_reads_the_warped_grid():
 
 def test_the_fits_warp_moves_a_part_the_basis_does_not_and_a_strong_prior_holds_it():
     box, target = _leaning_box()
-    n = box.shape[-1]
-    K = intrinsics(64, 40.0)[None]
-    pose = {"azimuth": torch.tensor([80.0]), "elevation": torch.tensor([15.0])}
-    pose["R"] = rotation_from_angles(pose["azimuth"], pose["elevation"])
-    mask = project_silhouette(target, K, pose["R"], camera_translation(1, 2.0), 64, 64)
-    args = (lambda dv: (box + dv).clamp(0, 1), torch.zeros(1, n ** 3), torch.zeros(1, 1), pose,
-            mask, K, 2.0, 32, 64, 150, 0.0, 0.05)
+    args = _box_fit(box, target, 80.0, 15.0)
     plain = fit_to_mask(*args, per_area=True).loss
     fit = fit_to_mask(*args, per_area=True, warp=(3, 0.01, 0.1))
     assert fit.warp.shape == (1, 3, 3, 3, 3)
