@@ -32,12 +32,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from s3d_data.files import atomic_write_npz
 from s3d_model.data import batches
 from s3d_model.evaluate import EvalError, open_subject
 from s3d_model.fitting import fit_from_starts, misfit
 from s3d_model.metrics import rotation_error_deg
 from s3d_model.network import reprojection_choice
 from s3d_model.projection import at_silhouette_size, camera_translation, project_silhouette
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from off_catalogue_groups import group_of  # noqa: E402
 
 BATCH = 16
 
@@ -111,10 +115,17 @@ def oracles(run, data, split="train", fit=None, threshold=None, views=2, seed=0,
     return res
 
 
+def _group(model_id) -> str:
+    """The off-catalogue group of a model id, or "-" for any other model."""
+    try:
+        return group_of(model_id)
+    except ValueError:
+        return "-"
+
+
 def table(res) -> str:
     """Markdown: per group (and all views) the median pose errors and misfits."""
-    groups = np.array([m.split("-")[2] if m.startswith("off-") and m.count("-") >= 3 else "-"
-                       for m in res["model_id"]])
+    groups = np.array([_group(m) for m in res["model_id"]])
     lines = ["| group | views | run: Med-Err / Acc π/6 | true shape: Med-Err / Acc π/6 | "
              "misfit: run | true pose | true pose lower |", "|---|---|---|---|---|---|---|"]
     for g in ["all", *sorted(set(groups) - {"-"})]:
@@ -147,7 +158,7 @@ def main(argv=None) -> int:
         print(f"fit_oracles: {e}", file=sys.stderr)
         return 2
     if a.out is not None:
-        np.savez(a.out, **res)
+        atomic_write_npz(a.out, **res)
     print(table(res))
     return 0
 

@@ -35,3 +35,8 @@ def test_a_run_without_a_fit_is_refused(smoke_run, mug_dataset, capsys):
     assert fit_oracles.main([str(smoke_run), str(mug_dataset), "--split", "test",
                              "--fit", "none"]) == 2
     assert "no test-time fit" in capsys.readouterr().err
+
+
+def test_the_groups_are_those_of_the_off_catalogue_ids():
+    assert fit_oracles._group("off-chair-tallback-003") == "tallback"
+    assert fit_oracles._group("proc-mug-000001") == "-"
