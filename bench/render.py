@@ -87,16 +87,6 @@ def _prepared(ref, spec):
     return normalize(mesh)[0]
 
 
-def _single_sampled():
-    """pyrender's offscreen framebuffer with 0 samples instead of its 4: the
-    renderbuffers it would make multisampled are made plain, and its blit
-    into the framebuffer it reads back copies them as they are."""
-    import pyrender.renderer as R
-    multisampled = R.glRenderbufferStorageMultisample
-    R.glRenderbufferStorageMultisample = \
-        lambda target, samples, fmt, w, h: multisampled(target, 0, fmt, w, h)
-
-
 def fair(backend: str, models: int, real: str | None, msaa: bool = False) -> dict:
     """The fair baseline (see the module docstring); run in its own process.
     msaa: leave pyrender's multisampling on (pyrender as installed)."""
@@ -105,7 +95,12 @@ def fair(backend: str, models: int, real: str | None, msaa: bool = False) -> dic
     import pyrender
     from PIL import Image
     if not msaa:
-        _single_sampled()
+        # the same 0-sample framebuffers as ours (see the module docstring)
+        import pyrender.renderer
+        from OpenGL import GL
+
+        from s3d_data.render import single_sampled
+        single_sampled(pyrender.renderer, GL)
 
     from s3d_data import cameras, shards
     from s3d_data.pipeline import view_cameras

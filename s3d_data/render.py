@@ -144,15 +144,24 @@ def _pyrender():
             "`pip install --no-deps pyrender==0.1.45` (its own pin, PyOpenGL==3.1.0, "
             "breaks OSMesa; `make install` does this).") from None
 
-    # pyrender draws into a 4x MSAA buffer; its depth resolve keeps a covered
-    # sample, which dilates masks by half a sample.  We supersample ourselves,
-    # so single-sample buffers give masks sampled exactly at sample centres
-    # (as the agreement check projects voxels) and render faster.
+    single_sampled(pyrender.renderer, GL)
+    return pyrender
+
+
+def single_sampled(renderer_module, GL):
+    """Make pyrender's offscreen framebuffers single-sampled: its
+    ``renderer_module`` (``pyrender.renderer``) then stores with 0 samples
+    the renderbuffers it would make 4x multisampled (on platforms with
+    framebuffers, EGL; OSMesa draws single-sampled anyway).  GL: PyOpenGL's
+    ``OpenGL.GL``, imported once the platform is bound."""
+    # pyrender's depth resolve keeps a covered sample, which dilates masks by
+    # half a sample.  We supersample ourselves, so single-sample buffers give
+    # masks sampled exactly at sample centres (as the agreement check projects
+    # voxels) and render faster; bench/render.py gives its baseline the same.
     def single_sample_storage(target, samples, internal_format, width, height):
         GL.glRenderbufferStorageMultisample(target, 0, internal_format, width, height)
 
-    pyrender.renderer.glRenderbufferStorageMultisample = single_sample_storage
-    return pyrender
+    renderer_module.glRenderbufferStorageMultisample = single_sample_storage
 
 
 # Our scenes hold exactly two directional lights (key and fill) and no point
