@@ -225,7 +225,8 @@ class ModelConfig(_Config):
     (:func:`s3d_model.fitting.warp`), fitted with the coefficients.  Unlike
     the free residual it moves the shape's parts instead of adding
     occupancy (a back leaning further, a seat set lower), so thin parts stay
-    thin.  0 = off."""
+    thin.  1 = one displacement for the whole shape (a translation);
+    0 = off."""
     fit_warp_lr: float = setting(0.005, 1e-6, 10.0)
     """Adam's step size for the fit's warp (``fit_warp_size``), in object
     units (the cube's side is 1)."""
