@@ -233,6 +233,12 @@ class ModelConfig(_Config):
     fit_warp_prior: float = setting(1.0, 0.0, 1e6)
     """Weight of mean(w^2) on the fit's warp displacements w
     (``fit_warp_size``), object units squared."""
+    fit_free_mirror: bool = setting(False)
+    """The fit's free parts (``fit_residual_size``, ``fit_warp_size``) made
+    symmetric about the category's mirror plane (the run record's, as for
+    ``mirror``), so that they can make a part the modes lack (a reclined
+    back) but not lean the shape to one side, which is how a wrong azimuth
+    fits the mask.  A run whose category has no plane refuses it."""
     fit_scale_axes: str = setting("xyz", choices=("xyz", "width", "auto"))
     """The stretch of ``fit_scale_lr``: ``xyz``, a scale per axis; ``width``,
     one scale for x and z and one for y (height), so that the depth one

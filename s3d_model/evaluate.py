@@ -322,7 +322,7 @@ FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts",
             "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes",
             "fit_size", "fit_depth_samples", "fit_refine_steps",
             "fit_residual_size", "fit_residual_lr", "fit_residual_prior",
-            "fit_warp_size", "fit_warp_lr", "fit_warp_prior")
+            "fit_warp_size", "fit_warp_lr", "fit_warp_prior", "fit_free_mirror")
 """The ``[model]`` keys of the test-time fit (``s3d-eval --fit``)."""
 
 
@@ -361,6 +361,9 @@ def override_test_time(model, record, run_dir, pose_select=None, fit=None):
             record.config.replace(model=cfg).check()
         except ConfigError as e:
             raise EvalError(f"{option} {value} does not fit {run_dir}: {e}") from None
+        if cfg.fit_free_mirror and record.mirror_plane is None:
+            raise EvalError(f"{option} {value}: [model] fit_free_mirror = true needs the "
+                            f"category's mirror plane, and {run_dir}'s run record has none")
         model.cfg = cfg
 
 
@@ -994,6 +997,8 @@ def _fit_line(r) -> str:
         g = r["fit_warp_size"]
         pose += (f", V warped by a {g}×{g}×{g} lattice of displacements (step "
                  f"{r['fit_warp_lr']:g}, prior {r['fit_warp_prior']:g})")
+    if r.get("fit_free_mirror") and (r.get("fit_residual_size") or r.get("fit_warp_size")):
+        pose += ", the free parts symmetric about the category's mirror plane"
     if r.get("fit_size") or r.get("fit_depth_samples"):
         fine = (f"silhouettes at {r.get('fit_px') or r.get('fit_size') or 'the run’s'} px and "
                 f"{r.get('fit_depth_samples') or 'the run’s'} samples a ray")

@@ -76,6 +76,40 @@ def warp(V, w):
                          align_corners=False)[:, 0]
 
 
+class FreePart(NamedTuple):
+    """A free part of the test-time fit beside the basis and the stretch
+    (:func:`coarse_residual`, :func:`warp`): ``[model] fit_residual_*`` or
+    ``fit_warp_*``."""
+
+    size: int
+    """G, the part's cells (residual) or lattice points (warp) a side."""
+    lr: float
+    """Adam's step size."""
+    prior: float
+    """Weight of mean(x^2) on the part x."""
+    mirror: int | None = None
+    """The voxel axis ([x, y, z]) that the category's mirror plane flips, the
+    part made symmetric about that plane (:func:`mirrored`; ``[model]
+    fit_free_mirror``), or None: free."""
+
+
+def mirrored(x, axis, vector=False):
+    """x (B, G, G, G), or with ``vector`` (B, 3, G, G, G) displacements along
+    x, y, z, indexed [x, y, z] on a grid symmetric about the cube's centre,
+    made symmetric about the plane that flips voxel ``axis``: (x + M x) / 2,
+    M the reflection (for displacements it also negates their component
+    along ``axis``).  axis None: x as it is."""
+    if axis is None:
+        return x
+    lead = 2 if vector else 1
+    m = x.flip(lead + axis)
+    if vector:
+        sign = torch.ones(3, dtype=x.dtype, device=x.device)
+        sign[axis] = -1.0
+        m = m * sign.view(1, 3, 1, 1, 1)
+    return 0.5 * (x + m)
+
+
 class Fit(NamedTuple):
     """What a fit to the mask returns, every tensor detached."""
 
@@ -178,9 +212,10 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
     stretch_head``; with scale_lr = 0 V is stretched by them as they are),
     or None: zeros; scale_init: (B, 3) log scales to start from instead
     (an earlier fit's, which this one goes on from), or None; residual:
-    (size G, step size, prior weight) of a free residual r (B, G, G, G)
-    fitted beside c (:func:`coarse_residual`: upsampled and added to dV,
-    with ``prior`` * mean(r^2)), or None; warp: the same of a displacement
+    a :class:`FreePart` (size G, step size, prior weight, mirror axis) of a
+    free residual r (B, G, G, G) fitted beside c (:func:`coarse_residual`:
+    upsampled and added to dV, with ``prior`` * mean(r^2)), or None; warp:
+    the same of a displacement
     lattice w (B, 3, G, G, G) (:func:`warp`: V, stretched, warped by it,
     with ``prior`` * mean(w^2)), or None; residual_init, warp_init: r and w
     to start from (an earlier fit's), or None: zeros.
@@ -200,36 +235,35 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
         free, moved, log_scales = _log_scales(len(c), scale_axes, scale_lr, scale_start, c,
                                               scale_init)
         stretched = scale_lr > 0 or scale_start is not None
-        r = _free_part(len(c), residual, (), residual_init, c)
-        w = _free_part(len(c), warp, (3,), warp_init, c)
+        r, w, used = _free_parts(len(c), residual, residual_init, warp, warp_init, c)
         opt = torch.optim.Adam([{"params": ps, "lr": rate} for ps, rate in (
-            ([c], lr), ([r], residual and residual[1]), ([w], warp and warp[1]),
+            ([c], lr), ([r], residual and residual.lr), ([w], warp and warp.lr),
             ([az, el], pose_lr), ([free], scale_lr)) if ps[0] is not None and rate])
 
         def objective():
             dv = (c @ basis).reshape(-1, n, n, n)
+            r_used, w_used = used()
             if r is not None:
-                dv = dv + coarse_residual(r, n)
+                dv = dv + coarse_residual(r_used, n)
             V = compose(dv if base is None else base.detach() + dv)
             log_s = log_scales()
             R = rotation_from_angles(az, el) if pose_lr > 0 else pose["R"].detach().float()
             # the stretch and the warp read at the rays' samples: no grid resampled per step
             sil = project_silhouette(V, K_s, R, t, size, depth_samples,
-                                     scale=torch.exp(log_s) if stretched else None, warp=w)
+                                     scale=torch.exp(log_s) if stretched else None, warp=w_used)
             return (misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
                     + scale_prior * (moved() ** 2).mean(-1)
-                    + _free_prior(r, residual) + _free_prior(w, warp))
+                    + _free_prior(r_used, residual) + _free_prior(w_used, warp))
 
         _descend(objective, opt, steps, el if pose_lr > 0 else None, elevation_range)
         with torch.no_grad():
             final = objective()
             log_s = log_scales()
-    parts = (None if r is None else r.detach(), None if w is None else w.detach())
-    if pose_lr <= 0:
-        return Fit(c.detach(), pose, final, log_s.detach(), *parts)
-    az, el = torch.remainder(az.detach(), 360.0), el.detach()
-    return Fit(c.detach(), _pose(az, el, rotation_from_angles(az, el)), final, log_s.detach(),
-               *parts)
+            parts = [None if x is None else x.detach() for x in used()]
+    if pose_lr > 0:
+        az, el = torch.remainder(az.detach(), 360.0), el.detach()
+        pose = _pose(az, el, rotation_from_angles(az, el))
+    return Fit(c.detach(), pose, final, log_s.detach(), *parts)
 
 
 def _descend(objective, opt, steps, el, elevation_range):
@@ -253,18 +287,38 @@ def coarse_residual(r, n):
 
 
 def _free_part(B, spec, lead, init, like):
-    """A free part of the fit (B, *lead, G, G, G) for spec (size G, step
-    size, prior), zeros or ``init``; None where spec is None or G is 0."""
-    if spec is None or spec[0] <= 0:
+    """A free part of the fit (B, *lead, G, G, G) for spec (a
+    :class:`FreePart`), zeros or ``init`` (made symmetric where spec is);
+    None where spec is None or G is 0."""
+    if spec is None or spec.size <= 0:
         return None
-    g = int(spec[0])
+    g = int(spec.size)
     x = like.new_zeros(B, *lead, g, g, g) if init is None else init.detach().float().clone()
-    return x.requires_grad_(True)
+    return _symmetric(x, spec).detach().requires_grad_(True)
+
+
+def _free_parts(B, residual, residual_init, warp, warp_init, like):
+    """(r, w, used): the fit's free residual and warp (:func:`_free_part`,
+    each None where off) and used() -> (r, w) as the objective uses them
+    (:func:`_symmetric`)."""
+    r = _free_part(B, residual, (), residual_init, like)
+    w = _free_part(B, warp, (3,), warp_init, like)
+
+    def used():
+        return _symmetric(r, residual), _symmetric(w, warp)
+    return r, w, used
+
+
+def _symmetric(x, spec):
+    """The free part x as the fit uses it: :func:`mirrored` where spec says
+    so.  A symmetric start then stays symmetric (its gradient is too), so
+    the part the prior weighs is the part used."""
+    return None if x is None else mirrored(x, spec.mirror, vector=x.dim() == 5)
 
 
 def _free_prior(x, spec):
     """spec's prior weight * mean(x^2) per image (B,), or 0 without the part."""
-    return 0.0 if x is None else spec[2] * (x ** 2).reshape(len(x), -1).mean(-1)
+    return 0.0 if x is None else spec.prior * (x ** 2).reshape(len(x), -1).mean(-1)
 
 
 def _log_scales(B, scale_axes, scale_lr, scale_start, like, scale_init=None):
@@ -314,7 +368,7 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
     that many steps with silhouettes at refine_size pixels and
     refine_depth_samples a ray (a finer projection than ``size``'s), and
     the objective there chooses among them; residual, warp:
-    :func:`fit_to_mask`'s free parts (size, step size, prior), or None.
+    :func:`fit_to_mask`'s free parts (each a :class:`FreePart`), or None.
     Returns the kept start's :class:`Fit` per image, pose with ``cos``,
     ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3) and
     ``winner`` its (B,) index into S.  With S = 1 this is

@@ -32,7 +32,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .fitting import coarse_residual, fit_from_starts, scale_axes, scale_prior, stretch, warp
+from .fitting import (FreePart, coarse_residual, fit_from_starts, scale_axes, scale_prior,
+                      stretch, warp)
 from .projection import (at_silhouette_size, camera_translation, fit_silhouette_size,
                          project_silhouette, rotation_from_angles, rotation_from_cos_sin)
 
@@ -308,6 +309,7 @@ class S3DNet(nn.Module):
         self.cfg = cfg
         self.image_size = int(image_size)
         self.mirror_axis = MIRROR_AXES[mirror_plane] + 1 if cfg.mirror else None
+        self.mirror_plane = mirror_plane
         self.width_coupling = None if width_coupling is None else float(width_coupling)
         self.front_side_iou = None if front_side_iou is None else float(front_side_iou)
         self.register_buffer("meanshape", meanshape.clone(), persistent=False)
@@ -495,7 +497,7 @@ class S3DNet(nn.Module):
             out.network_voxels, out.network_pose = out.voxels, out.pose()
             out.residual = self.fitted_residual(base, fit.c, fit.residual)
             out.voxels = self.fitted_voxels(base, fit, log_s is not None)
-            if cfg.fit_scale_lr > 0 or log_s is not None:
+            if self.fit_stretches(log_s is not None):
                 out.fitted_scale = torch.exp(fit.log_scale)
             out.fitted_pose = fit.pose
         return out
@@ -507,9 +509,15 @@ class S3DNet(nn.Module):
         stretches (``[model] fit_scale_lr``, or ``stretched``: the network's
         own stretch), warped by its lattice where it has one."""
         V = self.compose(self.fitted_residual(base, fit.c, fit.residual)).float()
-        if self.cfg.fit_scale_lr > 0 or stretched:
+        if self.fit_stretches(stretched):
             V = stretch(V, fit.log_scale)
         return V if fit.warp is None else warp(V, fit.warp)
+
+    def fit_stretches(self, network_stretches):
+        """Whether a fit's answer is stretched by its log scales: where the
+        fit stretches (``[model] fit_scale_lr``) or the network does
+        (``network_stretches``: it has a stretch head)."""
+        return self.cfg.fit_scale_lr > 0 or network_stretches
 
     def fit_projections(self, size, depth_samples, H):
         """The test-time fit's projections, ((size, depth samples) of its
@@ -581,19 +589,29 @@ class S3DNet(nn.Module):
 
     @property
     def fit_residual(self):
-        """The test-time fit's free residual, (size, step size, prior) of
-        ``[model] fit_residual_*`` for :func:`s3d_model.fitting.fit_to_mask`,
-        or None (off)."""
+        """The test-time fit's free residual, a
+        :class:`~s3d_model.fitting.FreePart` of ``[model] fit_residual_*``
+        for :func:`s3d_model.fitting.fit_to_mask`, or None (off)."""
         c = self.cfg
-        return (c.fit_residual_size, c.fit_residual_lr, c.fit_residual_prior) \
-            if c.fit_residual_size else None
+        return self._free_part(c.fit_residual_size, c.fit_residual_lr, c.fit_residual_prior)
 
     @property
     def fit_warp(self):
-        """The test-time fit's warp, (size, step size, prior) of ``[model]
-        fit_warp_*`` for :func:`s3d_model.fitting.fit_to_mask`, or None (off)."""
+        """The test-time fit's warp, a :class:`~s3d_model.fitting.FreePart`
+        of ``[model] fit_warp_*``, or None (off)."""
         c = self.cfg
-        return (c.fit_warp_size, c.fit_warp_lr, c.fit_warp_prior) if c.fit_warp_size else None
+        return self._free_part(c.fit_warp_size, c.fit_warp_lr, c.fit_warp_prior)
+
+    def _free_part(self, size, lr, prior):
+        """A FreePart of these settings, symmetric about the category's
+        plane with ``[model] fit_free_mirror``; None where size is 0."""
+        if not size:
+            return None
+        if self.cfg.fit_free_mirror and self.mirror_plane not in MIRROR_AXES:
+            raise ValueError(f"[model] fit_free_mirror = true needs the category's mirror "
+                             f"plane (x or z), got {self.mirror_plane!r}")
+        return FreePart(size, lr, prior,
+                        MIRROR_AXES[self.mirror_plane] if self.cfg.fit_free_mirror else None)
 
     def fitted_residual(self, base, c, r=None):
         """dV (B, N, N, N) of a fit's answer: the decoder's part ``base`` (or

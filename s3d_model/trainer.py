@@ -292,12 +292,13 @@ def _basis_and_plane(info: DatasetInfo, cfg: TrainConfig, train_set: ViewSet, me
                              f"only {len(train_set.model_ids)} models")
         basis = shape_basis(grids, meanshape, k)
     plane = info.mirror_plane
-    if cfg.model.mirror and plane is None:
+    key = "mirror" if cfg.model.mirror else "fit_free_mirror" if cfg.model.fit_free_mirror else None
+    if key and plane is None:
         why = ("records no mirror plane (render it again, or run `s3d-data meanshape` on it)"
                if info.symmetry is None else
                f"has none: its mean shape's mirror IoU is {info.symmetry['mirror_iou']}, under "
                f"{info.symmetry['min_iou']}")
-        raise TrainError(f"{info.path}: [model] mirror = true needs the category's mirror "
+        raise TrainError(f"{info.path}: [model] {key} = true needs the category's mirror "
                          f"plane; the dataset {why}")
     return basis, plane
 

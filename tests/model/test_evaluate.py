@@ -266,7 +266,7 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     # 48 does not divide the 64-px masks: the fit takes the largest size that does
     fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\nfit_starts = 3\n'
                    'fit_size = 48\nfit_refine_steps = 2\nfit_residual_size = 2\n'
-                   'fit_warp_size = 2\nfit_warp_prior = 10.0\n')
+                   'fit_warp_size = 2\nfit_warp_prior = 10.0\nfit_free_mirror = true\n')
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "fit",
                       "--fit", fit, "--device", "cpu", "--no-pictures")
     assert code == 0, text
@@ -284,6 +284,7 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     assert rep["fit_residual_size"] == 2 and rep["fit_warp_size"] == 2
     assert "a free 2×2×2 residual beside the basis" in md
     assert "V warped by a 2×2×2 lattice of displacements (step 0.005, prior 10)" in md
+    assert rep["fit_free_mirror"] and "the free parts symmetric about the category's mirror" in md
     assert f"Protocol: {rep['views_per_instance']} test view" in md
     # smoke's "auto" axes, resolved by the run's own width coupling, said in both reports
     run = load_checkpoint(smoke_run / CHECKPOINT)["run"]
@@ -317,3 +318,20 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     assert code == 0 and own["fit_source"] == "the run's config" and "left as it was" not in text
     saved = json.loads((smoke_run / "threshold.json").read_text())
     assert saved["report"] == str((tmp_path / "own").resolve())
+
+
+def test_a_mirrored_fit_needs_the_categorys_plane(smoke_run, tmp_path):
+    from dataclasses import replace
+
+    from s3d_model.evaluate import EvalError, open_run, override_test_time
+    _, record, model = open_run(smoke_run)
+    assert record.mirror_plane in ("x", "z")
+    fit = tmp_path / "mirror.toml"
+    fit.write_text('base = "smoke"\n[model]\nfit_warp_size = 2\nfit_free_mirror = true\n')
+    with pytest.raises(EvalError, match="fit_free_mirror = true needs the category's mirror plane"):
+        override_test_time(model, replace(record, mirror_plane=None), smoke_run, fit=str(fit))
+    override_test_time(model, record, smoke_run, fit=str(fit))
+    assert model.fit_warp.mirror in (0, 2) and model.fit_residual is None
+    model.mirror_plane = None
+    with pytest.raises(ValueError, match="fit_free_mirror"):
+        model.fit_warp

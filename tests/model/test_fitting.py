@@ -1,6 +1,6 @@
 import torch
 
-from s3d_model.fitting import MIN_AREA, fit_to_mask, misfit, stretch
+from s3d_model.fitting import MIN_AREA, FreePart, fit_to_mask, misfit, stretch
 from s3d_model.projection import (camera_translation, intrinsics, project_silhouette,
                                   rotation_from_angles)
 
@@ -125,7 +125,7 @@ def test_the_fits_free_residual_adds_a_part_the_basis_does_not_span():
     plain = fit_to_mask(*args, per_area=True)
     assert plain.residual is None and plain.warp is None and plain.winner is None
     plain = plain.loss
-    fit = fit_to_mask(*args, per_area=True, residual=(8, 0.05, 0.1))
+    fit = fit_to_mask(*args, per_area=True, residual=FreePart(8, 0.05, 0.1))
     free, r = fit.loss, fit.residual
     assert r.shape == (1, 8, 8, 8)
     assert float(free) < 0.3 * float(plain)
@@ -135,7 +135,7 @@ def test_the_fits_free_residual_adds_a_part_the_basis_does_not_span():
     assert float(up[12:20, 18:26, 12:20].mean()) > 0.15
     assert float(up[:, :6].abs().mean()) < 0.05
     # and a strong prior holds it at zero
-    f0 = fit_to_mask(*args, per_area=True, residual=(8, 0.05, 1e5))
+    f0 = fit_to_mask(*args, per_area=True, residual=FreePart(8, 0.05, 1e5))
     held, r0 = f0.loss, f0.residual
     assert float(r0.abs().max()) < 1e-3 and float(held) > 0.9 * float(plain)
 
@@ -180,11 +180,49 @@ def test_the_fits_warp_moves_a_part_the_basis_does_not_and_a_strong_prior_holds_
     box, target = _leaning_box()
     args = _box_fit(box, target, 80.0, 15.0)
     plain = fit_to_mask(*args, per_area=True).loss
-    fit = fit_to_mask(*args, per_area=True, warp=(3, 0.01, 0.1))
+    fit = fit_to_mask(*args, per_area=True, warp=FreePart(3, 0.01, 0.1))
     assert fit.warp.shape == (1, 3, 3, 3, 3)
     assert float(fit.loss) < 0.3 * float(plain)
     # the top layer of the lattice moved along +z, the bottom stayed
     dz = fit.warp[0, 2]
     assert float(dz[:, 2].mean()) > 0.05 and float(dz[:, 0].mean()) < float(dz[:, 2].mean()) / 2
-    held = fit_to_mask(*args, per_area=True, warp=(3, 0.01, 1e5))
+    held = fit_to_mask(*args, per_area=True, warp=FreePart(3, 0.01, 1e5))
     assert float(held.warp.abs().max()) < 1e-3 and float(held.loss) > 0.9 * float(plain)
+
+
+def test_mirrored_parts_are_symmetric_and_a_symmetric_part_is_kept():
+    from s3d_model.fitting import mirrored
+    g = torch.Generator().manual_seed(0)
+    r = torch.randn(2, 4, 4, 4, generator=g)
+    w = torch.randn(2, 3, 3, 3, 3, generator=g)
+    assert mirrored(r, None) is r
+    for axis in (0, 2):
+        rs = mirrored(r, axis)
+        assert torch.equal(rs, rs.flip(1 + axis)) and torch.equal(mirrored(rs, axis), rs)
+        ws = mirrored(w, axis, vector=True)
+        flipped = ws.flip(2 + axis)
+        # a displacement along the plane's normal changes sign in the mirror, the others not
+        assert torch.allclose(flipped[:, axis], -ws[:, axis])
+        others = [a for a in range(3) if a != axis]
+        assert torch.allclose(flipped[:, others], ws[:, others])
+        assert torch.allclose(mirrored(ws, axis, vector=True), ws)
+
+
+def test_a_mirrored_warp_leans_along_the_plane_but_not_across_it():
+    from s3d_model.fitting import mirrored, warp
+    box, along = _leaning_box()                     # the top leans along z: in the plane x = 0
+    across = along.permute(0, 3, 2, 1).contiguous()  # the same lean along x: across it
+    assert torch.equal(box.permute(0, 3, 2, 1), box)
+    for target, leans in ((along, True), (across, False)):
+        args = _box_fit(box, target, 80.0 if leans else -10.0, 15.0)
+        plain = fit_to_mask(*args, per_area=True).loss
+        free = fit_to_mask(*args, per_area=True, warp=FreePart(3, 0.01, 0.1))
+        sym = fit_to_mask(*args, per_area=True, warp=FreePart(3, 0.01, 0.1, mirror=0))
+        assert float(free.loss) < 0.3 * float(plain)
+        assert torch.allclose(mirrored(sym.warp, 0, vector=True), sym.warp, atol=1e-7)
+        V = warp(box, sym.warp)
+        assert torch.allclose(V, V.flip(1), atol=1e-5)  # the fitted shape stays symmetric
+        if leans:
+            assert float(sym.loss) < 0.3 * float(plain)
+        else:
+            assert float(sym.loss) > 2 * float(free.loss)

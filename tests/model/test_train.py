@@ -346,3 +346,21 @@ def test_the_aligned_template_is_the_mean_of_the_train_voxels_at_one_proportion(
     grids = load_views(dataset_info(mug_dataset), "train", 1, 0).voxels.numpy()
     np.testing.assert_allclose(record.meanshape, align_extents(grids).mean(0), atol=1e-6)
     assert not np.allclose(record.meanshape, np.load(mug_dataset / "meanshape.npy"), atol=0.05)
+
+
+@pytest.mark.parametrize("key", ["mirror", "fit_free_mirror"])
+def test_a_mirror_needs_the_datasets_plane(key, tmp_path):
+    from types import SimpleNamespace
+
+    from s3d_model.trainer import TrainError, _basis_and_plane
+    cfg = preset("smoke")
+    cfg = cfg.replace(basis_prior=0.0,
+                      model=cfg.model.replace(basis_size=0, free_residual=True, fit_steps=0,
+                                              **{key: True}))
+    info = SimpleNamespace(path=tmp_path, mirror_plane=None,
+                           symmetry={"mirror_iou": {"x": 0.6, "z": 0.5}, "min_iou": 0.9})
+    with pytest.raises(TrainError, match=f"{key} = true needs the category's mirror plane"):
+        _basis_and_plane(info, cfg, None, np.zeros((32, 32, 32), np.float32), None, None)
+    info.mirror_plane = "x"
+    _, plane = _basis_and_plane(info, cfg, None, np.zeros((32, 32, 32), np.float32), None, None)
+    assert plane == "x"
