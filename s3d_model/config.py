@@ -158,8 +158,15 @@ class ModelConfig(_Config):
     the catalogue has none like) is fitted from every side; the lowest
     objective wins as among the other starts.  Costs this many more fits.
     0 = none."""
+    fit_elevation_starts: int = setting(0, 0, 12, kind=int)
+    """Further starts of the test-time fit after ``fit_azimuth_starts``:
+    the chosen pose's azimuth at this many elevations spread evenly over
+    the run's elevation range (the centres of as many equal parts), so an
+    object the network reads as seen from too high or too low (a reclined
+    chair read as an upright one from above) is also fitted from the
+    elevations it was not read at.  Costs this many more fits.  0 = none."""
     fit_screen_steps: int = setting(0, 0, 1000, kind=int)
-    """With ``fit_azimuth_starts``: every start is first fitted this many
+    """With ``fit_azimuth_starts`` or ``fit_elevation_starts``: every start is first fitted this many
     steps, and only the ``fit_starts`` with the lowest objective then are
     fitted in full (``fit_steps``), so the azimuth starts cost this many
     steps each instead of a whole fit.  0 = every start fitted in full."""

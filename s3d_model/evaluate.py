@@ -318,7 +318,7 @@ class Subject:
 
 
 FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts",
-            "fit_azimuth_starts", "fit_screen_steps", "fit_pose_lr",
+            "fit_azimuth_starts", "fit_elevation_starts", "fit_screen_steps", "fit_pose_lr",
             "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes",
             "fit_size", "fit_depth_samples", "fit_refine_steps",
             "fit_residual_size", "fit_residual_lr", "fit_residual_prior",
@@ -973,6 +973,9 @@ def _fit_line(r) -> str:
         else ""
     if r.get("fit_azimuth_starts"):
         pose += f" and {r['fit_azimuth_starts']} azimuths evenly around the circle"
+    if r.get("fit_elevation_starts"):
+        pose += f" and {r['fit_elevation_starts']} elevations evenly over the range"
+    if r.get("fit_azimuth_starts") or r.get("fit_elevation_starts"):
         if r.get("fit_screen_steps"):
             pose += (f" (each fitted {r['fit_screen_steps']} steps, the "
                      f"{r['fit_starts']} best then in full)")

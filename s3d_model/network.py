@@ -552,7 +552,9 @@ class S3DNet(nn.Module):
         chosen pose, then the other hypotheses by the re-projection error of
         ``pose_select_shape``'s shape (from ``errors``, the choice's cache,
         where the choice already made them), then ``fit_azimuth_starts``
-        azimuths evenly around the circle from the chosen one, at its elevation."""
+        azimuths evenly around the circle from the chosen one, at its
+        elevation, then ``fit_elevation_starts`` elevations evenly over the
+        run's range, at its azimuth."""
         first = out.pose()
         hyp = out.hypotheses
         B, m = hyp["azimuth"].shape
@@ -561,14 +563,20 @@ class S3DNet(nn.Module):
         if S > 1:
             starts = self._hypothesis_starts(starts, out, errors, V, mask, K, distance, size,
                                              depth_samples, S)
-        n = self.cfg.fit_azimuth_starts
+        n, e = self.cfg.fit_azimuth_starts, self.cfg.fit_elevation_starts
+        like = {"device": first["azimuth"].device, "dtype": first["azimuth"].dtype}
+        grids = []
         if n:
-            az = torch.remainder(first["azimuth"][:, None] + 360.0 / (n + 1) * torch.arange(
-                1, n + 1, device=first["azimuth"].device, dtype=first["azimuth"].dtype), 360.0)
-            el = first["elevation"][:, None].expand(B, n)
-            grid = {"azimuth": az, "elevation": el,
-                    "R": rotation_from_angles(az.reshape(-1), el.reshape(-1)).reshape(B, n, 3, 3)
-                    .to(first["R"].dtype)}
+            grids.append((torch.remainder(first["azimuth"][:, None] + 360.0 / (n + 1)
+                                          * torch.arange(1, n + 1, **like), 360.0),
+                          first["elevation"][:, None].expand(B, n)))
+        if e:
+            lo, hi = self.elevation_range.tolist()
+            grids.append((first["azimuth"][:, None].expand(B, e),
+                          (lo + (hi - lo) * (torch.arange(e, **like) + 0.5) / e).expand(B, e)))
+        for az, el in grids:
+            R = rotation_from_angles(az.reshape(-1), el.reshape(-1)).reshape(*az.shape, 3, 3)
+            grid = {"azimuth": az, "elevation": el, "R": R.to(first["R"].dtype)}
             starts = {k: torch.cat([starts[k], grid[k]], 1) for k in starts}
         return starts
 

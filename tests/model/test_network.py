@@ -409,6 +409,28 @@ def test_azimuth_starts_find_a_pose_no_hypothesis_has():
     assert (errors[0] > 90.0).all() and (errors[3] < 3.0).all(), errors
 
 
+def test_elevation_starts_spread_over_the_range_at_the_chosen_azimuth():
+    from s3d_model import metrics as M
+    from s3d_model.projection import rotation_from_angles
+    shape = _asymmetric_shape()
+    mask, K = _mask_of(shape, 60.0, 5.0)
+    truth = rotation_from_angles(torch.full((2,), 60.0), torch.full((2,), 5.0))
+    model = _fit_model(shape, [60.0, 250.0], fit_starts=2, fit_azimuth_starts=1,
+                       fit_elevation_starts=4)
+    out = model.infer(_images(2), mask, K, 2.0, 32, 32)
+    fitted, out.fitted_pose = out.fitted_pose, None   # the starts as infer made them
+    starts = model._fit_starts(out, {}, out.network_voxels, mask, K, 2.0, 32, 32)
+    out.fitted_pose = fitted
+    # the 2 hypotheses, the azimuth start (60 + 180), then 4 elevations over (0, 40) at 60
+    assert starts["azimuth"].shape == (2, 7)
+    assert starts["azimuth"][:, 2].tolist() == pytest.approx([240.0, 240.0])
+    assert (starts["azimuth"][:, 3:] == 60.0).all()
+    assert starts["elevation"][0, 3:].tolist() == pytest.approx([5.0, 15.0, 25.0, 35.0])
+    want = rotation_from_angles(torch.full((4,), 60.0), torch.tensor([5.0, 15.0, 25.0, 35.0]))
+    assert torch.allclose(starts["R"][0, 3:], want.to(starts["R"].dtype), atol=1e-6)
+    assert (M.rotation_error_deg(out.pose()["R"], truth) < 3.0).all()
+
+
 @pytest.mark.parametrize("refine, calls", [
     ({}, [(10, 5, 32, 32), (4, 60, 32, 32)]),
     # screened and fitted at the run's 32 px, then the 2 kept of each image 10 steps at 64
