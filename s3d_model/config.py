@@ -166,10 +166,11 @@ class ModelConfig(_Config):
     chair read as an upright one from above) is also fitted from the
     elevations it was not read at.  Costs this many more fits.  0 = none."""
     fit_screen_steps: int = setting(0, 0, 1000, kind=int)
-    """With ``fit_azimuth_starts`` or ``fit_elevation_starts``: every start is first fitted this many
-    steps, and only the ``fit_starts`` with the lowest objective then are
-    fitted in full (``fit_steps``), so the azimuth starts cost this many
-    steps each instead of a whole fit.  0 = every start fitted in full."""
+    """With ``fit_azimuth_starts`` or ``fit_elevation_starts``: every start
+    is first fitted this many steps, and only the ``fit_starts`` with the
+    lowest objective then are fitted in full (``fit_steps``), so those starts
+    cost this many steps each instead of a whole fit.  0 = every start
+    fitted in full."""
     fit_size: int = setting(0, 0, 256, kind=int)
     """The test-time fit's silhouettes, pixels a side, at most (the mask
     box-filtered to the largest size at most this that divides it, so 64 is

@@ -32,8 +32,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig, scaled
-from .fitting import (FreePart, coarse_residual, fit_from_starts, scale_axes, scale_prior,
-                      stretch, warp)
+from .fitting import (FreePart, coarse_residual, fit_from_starts, mirrored, scale_axes,
+                      scale_prior, stretch, warp)
 from .projection import (at_silhouette_size, camera_translation, fit_silhouette_size,
                          project_silhouette, rotation_from_angles, rotation_from_cos_sin)
 
@@ -308,7 +308,7 @@ class S3DNet(nn.Module):
                              f"(x or z), got {mirror_plane!r}")
         self.cfg = cfg
         self.image_size = int(image_size)
-        self.mirror_axis = MIRROR_AXES[mirror_plane] + 1 if cfg.mirror else None
+        self.mirror_axis = MIRROR_AXES[mirror_plane] if cfg.mirror else None
         self.mirror_plane = mirror_plane
         self.width_coupling = None if width_coupling is None else float(width_coupling)
         self.front_side_iou = None if front_side_iou is None else float(front_side_iou)
@@ -412,9 +412,7 @@ class S3DNet(nn.Module):
             V = self.meanshape + residual
         else:
             V = (self.meanshape + residual).clamp(0.0, 1.0)
-        if self.mirror_axis is not None:
-            V = 0.5 * (V + V.flip(self.mirror_axis))
-        return V
+        return mirrored(V, self.mirror_axis)
 
     @staticmethod
     def selector_index(pose):
