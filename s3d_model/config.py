@@ -30,6 +30,9 @@ class ConfigError(SettingsError):
 
 POSE_SELECT = ("selector", "silhouette", "student")
 """The test-time pose choices (``[model] pose_select``, ``s3d-eval --pose-select``)."""
+FIT_RANKS = ("objective", "misfit")
+"""What ranks the test-time fit's starts (``[model] fit_rank``,
+:func:`s3d_model.fitting.fit_from_starts`)."""
 
 
 class _Config(Settings):
@@ -167,10 +170,19 @@ class ModelConfig(_Config):
     elevations it was not read at.  Costs this many more fits.  0 = none."""
     fit_screen_steps: int = setting(0, 0, 1000, kind=int)
     """With ``fit_azimuth_starts`` or ``fit_elevation_starts``: every start
-    is first fitted this many steps, and only the ``fit_starts`` with the
-    lowest objective then are fitted in full (``fit_steps``), so those starts
-    cost this many steps each instead of a whole fit.  0 = every start
-    fitted in full."""
+    is first fitted this many steps, and only the ``fit_starts`` ranked
+    lowest then (``fit_rank``) are fitted in full (``fit_steps``), so those
+    starts cost this many steps each instead of a whole fit.  0 = every
+    start fitted in full."""
+    fit_rank: str = setting("objective", choices=FIT_RANKS)
+    """What ranks the fit's starts, in the screening (``fit_screen_steps``)
+    and in the final choice among those fitted in full: ``objective``, the
+    whole fit objective (the silhouette misfit plus the prior terms on the
+    coefficients, the stretch and the free parts); ``misfit``, the
+    silhouette misfit alone, so that a pose whose mask needs a shape
+    farther from the network's (a deep seat seen at its true, lower
+    elevation) is not ranked below one the mean-like shape fits at a wrong
+    pose only because its shape pays more prior."""
     fit_size: int = setting(0, 0, 256, kind=int)
     """The test-time fit's silhouettes, pixels a side, at most (the mask
     box-filtered to the largest size at most this that divides it, so 64 is

@@ -318,7 +318,8 @@ class Subject:
 
 
 FIT_KEYS = ("fit_steps", "fit_prior", "fit_per_area", "fit_lr", "fit_starts",
-            "fit_azimuth_starts", "fit_elevation_starts", "fit_screen_steps", "fit_pose_lr",
+            "fit_azimuth_starts", "fit_elevation_starts", "fit_screen_steps", "fit_rank",
+            "fit_pose_lr",
             "fit_scale_lr", "fit_scale_prior", "fit_scale_prior_width", "fit_scale_axes",
             "fit_size", "fit_depth_samples", "fit_refine_steps",
             "fit_residual_size", "fit_residual_lr", "fit_residual_prior",
@@ -979,6 +980,10 @@ def _fit_line(r) -> str:
         if r.get("fit_screen_steps"):
             pose += (f" (each fitted {r['fit_screen_steps']} steps, the "
                      f"{r['fit_starts']} best then in full)")
+    several = (r.get("fit_starts", 1) > 1 or r.get("fit_azimuth_starts")
+               or r.get("fit_elevation_starts"))
+    if several and r.get("fit_rank", "objective") == "misfit":
+        pose += ", the starts ranked by their silhouette misfit alone (not the priors)"
     if r.get("fit_scale_lr"):
         used = r.get("fit_scale_axes_used", r.get("fit_scale_axes", "xyz"))
         axes = ("along each axis" if used == "xyz" else

@@ -28,6 +28,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from .config import FIT_RANKS
 from .projection import (at_silhouette_size, camera_translation, displacement_at,
                          project_silhouette, rotation_from_angles)
 
@@ -130,6 +131,9 @@ class Fit(NamedTuple):
     """(B, 3, G, G, G) the displacement lattice (:func:`warp`), or None."""
     winner: torch.Tensor | None = None
     """(B,) long: :func:`fit_from_starts`' index of the start kept, else None."""
+    misfit: torch.Tensor | None = None
+    """(B,) the data term alone at the end (:func:`misfit`), ``loss``
+    without the prior terms."""
 
 
 WIDTH_COUPLING_MIN = 0.5
@@ -251,19 +255,19 @@ def fit_to_mask(compose, basis, coefficients, pose, mask, K, distance, size, dep
             # the stretch and the warp read at the rays' samples: no grid resampled per step
             sil = project_silhouette(V, K_s, R, t, size, depth_samples,
                                      scale=torch.exp(log_s) if stretched else None, warp=w_used)
-            return (misfit(sil, target, per_area) + prior * (c ** 2).mean(-1)
-                    + scale_prior * (moved() ** 2).mean(-1)
-                    + _free_prior(r_used, residual) + _free_prior(w_used, warp))
+            data = misfit(sil, target, per_area)
+            return data, (data + prior * (c ** 2).mean(-1) + scale_prior * (moved() ** 2).mean(-1)
+                          + _free_prior(r_used, residual) + _free_prior(w_used, warp))
 
-        _descend(objective, opt, steps, el if pose_lr > 0 else None, elevation_range)
+        _descend(lambda: objective()[1], opt, steps, el if pose_lr else None, elevation_range)
         with torch.no_grad():
-            final = objective()
+            data, final = objective()
             log_s = log_scales()
             parts = [None if x is None else x.detach() for x in used()]
     if pose_lr > 0:
         az, el = torch.remainder(az.detach(), 360.0), el.detach()
         pose = _pose(az, el, rotation_from_angles(az, el))
-    return Fit(c.detach(), pose, final, log_s.detach(), *parts)
+    return Fit(c.detach(), pose, final, log_s.detach(), *parts, misfit=data)
 
 
 def _descend(objective, opt, steps, el, elevation_range):
@@ -353,25 +357,29 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
                     base=None, per_area=False, scale_lr=0.0, scale_prior=0.0,
                     scale_axes="xyz", screen_steps=0, keep=0, scale_start=None,
                     refine_steps=0, refine_size=None, refine_depth_samples=None,
-                    residual=None, warp=None) -> Fit:
+                    residual=None, warp=None, rank="objective") -> Fit:
     """:func:`fit_to_mask` from S start poses per image, keeping for each
-    image the start whose fit ends with the lowest objective.
+    image the start whose fit ends lowest by ``rank``.
 
     starts: ``azimuth``, ``elevation`` (B, S) degrees and ``R`` (B, S, 3, 3);
     the other arguments as :func:`fit_to_mask` (per image; they are repeated
     S times).  screen_steps, keep: with both > 0 and keep < S, every start
-    is first fitted ``screen_steps`` steps and only the ``keep`` with the
-    lowest objective then (in the order of ``starts`` among equals) are
+    is first fitted ``screen_steps`` steps and only the ``keep`` lowest by
+    ``rank`` then (in the order of ``starts`` among equals) are
     fitted in full from their start poses; scale_start (B, 3) or None as
     :func:`fit_to_mask`'s.  refine_steps, refine_size,
     refine_depth_samples: with refine_steps > 0, every fitted start goes on
     that many steps with silhouettes at refine_size pixels and
     refine_depth_samples a ray (a finer projection than ``size``'s), and
-    the objective there chooses among them; residual, warp:
-    :func:`fit_to_mask`'s free parts (each a :class:`FreePart`), or None.
-    Returns the kept start's :class:`Fit` per image, pose with ``cos``,
-    ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3) and
-    ``winner`` its (B,) index into S.  With S = 1 this is
+    the fits there are the ones ranked; residual, warp:
+    :func:`fit_to_mask`'s free parts (each a :class:`FreePart`), or None;
+    rank: what orders the starts, in the screening and in the choice (one
+    of :data:`s3d_model.config.FIT_RANKS`): ``"objective"`` (``Fit.loss``,
+    the data term and the priors) or ``"misfit"`` (``Fit.misfit``, the data
+    term alone).  Returns the
+    kept start's :class:`Fit` per image, pose with ``cos``, ``sin``,
+    ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3) and ``winner`` its
+    (B,) index into S.  With S = 1 this is
     :func:`fit_to_mask` from that start.
     """
     B, S = starts["azimuth"].shape
@@ -393,7 +401,7 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
 
     index = torch.arange(S, device=starts["azimuth"].device).expand(B, S)
     if screen_steps > 0 and 0 < keep < S:
-        screened = run(index, screen_steps).loss.reshape(B, S)
+        screened = _ranked(run(index, screen_steps), rank).reshape(B, S)
         index = screened.argsort(dim=1, stable=True)[:, :keep].sort(1).values
     fit = run(index, steps)
     if refine_steps > 0:
@@ -402,7 +410,7 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
             compose, basis, fit.c, fit.pose, rep(mask, s), rep(K, s), distance, refine_size,
             refine_depth_samples, refine_steps, *args, rep(base, s), *rest,
             rep(scale_start, s), fit.log_scale, residual, fit.residual, warp, fit.warp)
-    best = fit.loss.reshape(B, index.shape[1]).argmin(1)
+    best = _ranked(fit, rank).reshape(B, index.shape[1]).argmin(1)
     pick = torch.arange(B, device=best.device) * index.shape[1] + best
     winner = index[torch.arange(B, device=best.device), best]
     pose = fit.pose
@@ -410,4 +418,12 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
     def kept(x):
         return None if x is None else x[pick]
     return Fit(fit.c[pick], _pose(pose["azimuth"][pick], pose["elevation"][pick], pose["R"][pick]),
-               fit.loss[pick], fit.log_scale[pick], kept(fit.residual), kept(fit.warp), winner)
+               fit.loss[pick], fit.log_scale[pick], kept(fit.residual), kept(fit.warp), winner,
+               fit.misfit[pick])
+
+
+def _ranked(fit, rank):
+    """The (B,) numbers ``rank`` (one of FIT_RANKS) orders ``fit``'s starts by."""
+    if rank not in FIT_RANKS:
+        raise ValueError(f"rank {rank!r}: one of {', '.join(FIT_RANKS)}")
+    return fit.loss if rank == "objective" else fit.misfit

@@ -543,7 +543,7 @@ class S3DNet(nn.Module):
             cfg.fit_pose_lr if pose_lr is None else pose_lr, self.elevation_range,
             base, cfg.fit_per_area, cfg.fit_scale_lr, self.fit_scale_prior, self.fit_scale_axes,
             cfg.fit_screen_steps, cfg.fit_starts, log_s, cfg.fit_refine_steps, *fine,
-            self.fit_residual, self.fit_warp)
+            self.fit_residual, self.fit_warp, cfg.fit_rank)
 
     def _fit_starts(self, out, errors, V, mask, K, distance, size, depth_samples):
         """The test-time fit's start poses (B, S) (``[model] fit_starts``): the

@@ -265,7 +265,7 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     fit = tmp_path / "fit.toml"
     # 48 does not divide the 64-px masks: the fit takes the largest size that does
     fit.write_text('base = "smoke"\n[model]\nfit_steps = 5\nfit_pose_lr = 0.5\nfit_starts = 3\n'
-                   'fit_elevation_starts = 2\n'
+                   'fit_elevation_starts = 2\nfit_rank = "misfit"\n'
                    'fit_size = 48\nfit_refine_steps = 2\nfit_residual_size = 2\n'
                    'fit_warp_size = 2\nfit_warp_prior = 10.0\nfit_free_mirror = true\n')
     code, text = _cli(smoke_run, "--data", mug_dataset, "--out", tmp_path / "fit",
@@ -281,6 +281,8 @@ def test_the_fit_is_scored_beside_the_network_alone(smoke_run, mug_dataset, tmp_
     md = (tmp_path / "fit" / "report.md").read_text()
     assert "Test-time fit to each input's mask" in md and "silhouettes at 32 px" in md
     assert "3 azimuths evenly around the circle and 2 elevations evenly over the range" in md
+    assert rep["fit_rank"] == "misfit"
+    assert "the starts ranked by their silhouette misfit alone (not the priors)" in md
     assert "fitted to the mask (5 steps, 2 more at 32 px)" in md   # the tables' row
     # both free parts of the fit, carried into its refinement, and said so
     assert rep["fit_residual_size"] == 2 and rep["fit_warp_size"] == 2

@@ -226,3 +226,44 @@ def test_a_mirrored_warp_leans_along_the_plane_but_not_across_it():
             assert float(sym.loss) < 0.3 * float(plain)
         else:
             assert float(sym.loss) > 2 * float(free.loss)
+
+
+def test_the_fits_misfit_is_its_objective_without_the_priors():
+    box = torch.zeros(1, 32, 32, 32)
+    box[0, 10:22, 8:18, 10:22] = 1.0
+    target = box.clone()
+    target[0, 12:20, 18:26, 12:20] = 1.0
+    args = list(_box_fit(box, target, 30.0, 20.0))
+    args[9] = 20
+    free = fit_to_mask(*args, per_area=True, residual=FreePart(8, 0.05, 0.1))
+    assert float(free.misfit) > 0.0
+    prior = 0.1 * float((free.residual ** 2).mean())
+    assert abs(float(free.loss) - float(free.misfit) - prior) < 1e-6
+    held = fit_to_mask(*args, per_area=True)
+    assert float(held.loss) == float(held.misfit)
+
+
+def test_the_starts_are_ranked_by_the_objective_or_by_the_misfit_alone(monkeypatch):
+    # Start s ends with misfit m[s] and objective m[s] + p[s]: the objective
+    # ranks start 2 first, the misfit alone start 0, in the screening too.
+    import pytest
+
+    from s3d_model import fitting
+    m, p = torch.tensor([0.1, 0.3, 0.2, 0.4]), torch.tensor([0.5, 0.05, 0.0, 0.0])
+    seen = []
+
+    def fake(compose, basis, c, pose, *a, **k):
+        s = pose["azimuth"].long()
+        seen.append(s.tolist())
+        return fitting.Fit(c, pose, m[s] + p[s], torch.zeros(len(s), 3), misfit=m[s])
+    monkeypatch.setattr(fitting, "fit_to_mask", fake)
+    az = torch.arange(4.0)[None]
+    starts = {"azimuth": az, "elevation": torch.zeros(1, 4), "R": torch.eye(3).expand(1, 4, 3, 3)}
+    args = (None, None, torch.zeros(1, 1), starts, None, None, 2.0, 32, 32, 10, 0.0, 0.05)
+    for rank, kept, won in (("objective", [1, 2], 2), ("misfit", [0, 2], 0)):
+        seen.clear()
+        fit = fitting.fit_from_starts(*args, screen_steps=2, keep=2, rank=rank)
+        assert seen == [[0, 1, 2, 3], kept] and fit.winner.tolist() == [won]
+        assert fit.misfit.tolist() == pytest.approx([float(m[won])])
+    with pytest.raises(ValueError, match="misfit"):
+        fitting.fit_from_starts(*args, rank="prior")
