@@ -376,10 +376,9 @@ def fit_from_starts(compose, basis, coefficients, starts, mask, K, distance, siz
     rank: what orders the starts, in the screening and in the choice (one
     of :data:`s3d_model.config.FIT_RANKS`): ``"objective"`` (``Fit.loss``,
     the data term and the priors) or ``"misfit"`` (``Fit.misfit``, the data
-    term alone).  Returns the
-    kept start's :class:`Fit` per image, pose with ``cos``, ``sin``,
-    ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3) and ``winner`` its
-    (B,) index into S.  With S = 1 this is
+    term alone).  Returns the kept start's :class:`Fit` per image, pose
+    with ``cos``, ``sin``, ``azimuth``, ``elevation`` (B,), ``R`` (B, 3, 3)
+    and ``winner`` its (B,) index into S.  With S = 1 this is
     :func:`fit_to_mask` from that start.
     """
     B, S = starts["azimuth"].shape
